@@ -34,7 +34,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from ds_pmnet_jax import checkpoints, fusion, inference, metrics
+from ds_pmnet_jax import checkpoints, fusion, inference, metrics, torch_rng
 from ds_pmnet_jax import config as config_lib
 from ds_pmnet_jax.data import io, layouts
 from ds_pmnet_jax.models.patchmatchnet import PatchmatchNetConfig
@@ -61,6 +61,14 @@ class EvalConfig:
       error_max: full scale of the error pictures, depth units (None: 2 % of the depth range).
       skip_existing: resume (do not rerun views whose outputs exist).
       cams_dir, images_dir, num_depth: scene layout (as for ``TestFolderDataset``).
+      views: reference view ids to process and fuse (empty: every view of ``pair.txt``); the
+        sources of a chosen view come from the whole scene.
+      draws: where PatchmatchNet's initial uniform draw comes from: ``"jax"`` (``fold_in(key(seed),
+        view id)``) or ``"official_eval"``, the torch CPU stream of the official ``eval.py`` run
+        (``torch_rng.OfficialEvalDraws``: ``torch.manual_seed(draw_seed)``, ``draw_offset``
+        outputs for the DataLoader's base seed, then one ``torch.rand`` per view in ``pair.txt``
+        order), for parity with the official fused cloud.
+      draw_seed, draw_offset: of ``"official_eval"``.
     """
 
     model: Any = PatchmatchNetConfig()
@@ -79,6 +87,10 @@ class EvalConfig:
     cams_dir: str = "cams"
     images_dir: str = "images"
     num_depth: int = 192
+    views: tuple = ()
+    draws: str = "jax"
+    draw_seed: int = 0
+    draw_offset: int = 2
 
     def __post_init__(self):
         if self.num_views < 1:
@@ -86,6 +98,11 @@ class EvalConfig:
         if (self.height is None) != (self.width is None):
             raise ValueError("EvalConfig: give both height and width, or neither")
         fusion_config(self)  # validates the preset name
+        if self.draws not in ("jax", "official_eval"):
+            raise ValueError(f"EvalConfig.draws must be 'jax' or 'official_eval', got {self.draws!r}")
+        if self.draws == "official_eval" and not isinstance(self.model, PatchmatchNetConfig):
+            raise ValueError("EvalConfig.draws='official_eval' reproduces PatchmatchNet's torch draws; "
+                             f"the model is a {type(self.model).__name__}")
 
 
 def fusion_config(cfg: EvalConfig) -> fusion.FusionConfig:
@@ -169,11 +186,13 @@ def evaluate_scene(cfg: EvalConfig, predict: inference.Predictor, variables, sce
     """
     out_dir = pathlib.Path(out_dir)
     reader = inference.SceneReader(scene_dir, num_views=cfg.num_views, height=cfg.height, width=cfg.width,
-                                   cams_dir=cfg.cams_dir, images_dir=cfg.images_dir, num_depth=cfg.num_depth)
+                                   cams_dir=cfg.cams_dir, images_dir=cfg.images_dir, num_depth=cfg.num_depth,
+                                   views=cfg.views)
+    draws = torch_rng.OfficialEvalDraws(cfg.draw_seed, cfg.draw_offset) if cfg.draws == "official_eval" else None
     start = time.perf_counter()
     report = inference.infer_scene(predict, variables, reader, num_views=None, height=None, width=None, key=key,
                                    out_dir=out_dir, skip_existing=cfg.skip_existing, progress=progress,
-                                   pictures=cfg.pictures, error_max=cfg.error_max)
+                                   pictures=cfg.pictures, error_max=cfg.error_max, draws=draws)
     infer_s = time.perf_counter() - start
     done = report.done
     if report.inferred:
@@ -190,7 +209,9 @@ def evaluate_scene(cfg: EvalConfig, predict: inference.Predictor, variables, sce
         depths, confidences, images, cams, masks = _read_outputs(out_dir, done, fcfg.use_object_mask, report)
         start = time.perf_counter()
         try:
-            cloud = fusion.fuse(depths, confidences, images, cams, reader.pairs, fcfg,
+            chosen = set(reader.view_ids)
+            pairs = [(ref, src) for ref, src in reader.pairs if int(ref) in chosen]
+            cloud = fusion.fuse(depths, confidences, images, cams, pairs, fcfg,
                                 masks=masks if fcfg.use_object_mask else None, progress=progress)
             fusion.write_ply(out_dir / "fused.ply", cloud.points, cloud.colors)
         except (ValueError, OSError) as e:
@@ -285,6 +306,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--num-views", type=int, default=None)
     p.add_argument("--height", type=int, default=None)
     p.add_argument("--width", type=int, default=None)
+    p.add_argument("--views", default=None, help="comma-separated reference view ids (default: all)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("overrides", nargs="*", help="config overrides, dotted.path=value")
     return p
@@ -307,6 +329,11 @@ def main(argv=None) -> int:
         cfg = config_lib.apply_overrides(cfg, args.overrides)
         cli = {k: v for k, v in (("num_views", args.num_views), ("height", args.height), ("width", args.width))
                if v is not None}
+        if args.views is not None:
+            try:
+                cli["views"] = tuple(int(v) for v in args.views.split(",") if v.strip())
+            except ValueError:
+                raise ValueError(f"--views: expected comma-separated integers, got {args.views!r}") from None
         cfg = dataclasses.replace(cfg, **cli)
         if args.init == "random":
             variables = inference.init_variables(cfg.model, jax.random.key(cfg.seed))

@@ -71,7 +71,10 @@ _IMAGE_EXTS = (".jpg", ".png", ".jpeg")
 def _predict_patchmatchnet(variables, images, K, E, depth_range, key, *, model_config):
     # Module-level and jitted with the (hashable, frozen) config static: JAX's own cache then
     # compiles once per (config, input shapes) for the whole process.
-    out = PatchmatchNet(model_config).apply(variables, images, K, E, depth_range, key=key)
+    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        out = PatchmatchNet(model_config).apply(variables, images, K, E, depth_range, key=key)
+    else:  # the initial uniform draw itself (e.g. torch_rng.OfficialEvalDraws)
+        out = PatchmatchNet(model_config).apply(variables, images, K, E, depth_range, rand_init=key)
     return {"depth": out["depth"], "confidence": out["confidence"]}
 
 
@@ -86,7 +89,8 @@ class Predictor:
     """``predict(variables, images, K, E, depth_range, key) -> dict`` for one model config.
 
     Call with ``images [B, V, H, W, 3]`` float32 RGB in [0, 1] (view 0 the reference), ``K
-    [B, V, 3, 3]``, ``E [B, V, 4, 4]``, ``depth_range [B, 2]`` and a PRNG key. The dict always holds
+    [B, V, 3, 3]``, ``E [B, V, 4, 4]``, ``depth_range [B, 2]`` and a PRNG key (PatchmatchNet also
+    takes its initial uniform draw ``[B, 48, H/8, W/8]`` in place of the key). The dict always holds
     ``depth [B, H, W]`` (camera z, units of ``depth_range``) and ``confidence [B, H, W]``; the
     names in ``outputs`` beyond those may add ``uncertainty [B, H, W]`` and ``flow [B, M, h, w,
     2]`` (plane flow in pixels of its level).
@@ -209,7 +213,7 @@ class SceneReader:
 
     def __init__(self, scene_dir, *, num_views: int, height: int | None = None, width: int | None = None,
                  cams_dir: str = "cams", images_dir: str = "images", num_depth: int = 192,
-                 half_pixel: bool = False, multiple: int = 8):
+                 half_pixel: bool = False, multiple: int = 8, views=None):
         self.scene_dir = pathlib.Path(scene_dir)
         if not self.scene_dir.is_dir():
             raise ValueError(f"{self.scene_dir}: not a folder")
@@ -227,12 +231,20 @@ class SceneReader:
             raise ValueError(f"{self.scene_dir / 'pair.txt'}: not found (not a scene folder)")
         self.pairs = io.read_pair(self.scene_dir / "pair.txt")
         self.sources = {int(ref): [int(s) for s, _ in src] for ref, src in self.pairs}
+        self._refs = None
+        if views:
+            unknown = sorted(set(int(v) for v in views) - set(self.sources))
+            if unknown:
+                raise ValueError(f"{self.scene_dir / 'pair.txt'}: no reference view {unknown} "
+                                 f"(it lists {len(self.sources)} views)")
+            wanted = set(int(v) for v in views)
+            self._refs = [int(ref) for ref, _ in self.pairs if int(ref) in wanted]
         self._bad: dict[int, ViewError] = {}  # views found unusable in this run, with the reason
 
     @property
     def view_ids(self) -> list[int]:
-        """Reference view ids in pair.txt order."""
-        return [int(ref) for ref, _ in self.pairs]
+        """Reference view ids in pair.txt order (only those of ``views`` when it was given)."""
+        return list(self._refs) if self._refs is not None else [int(ref) for ref, _ in self.pairs]
 
     def image_path(self, vid: int) -> pathlib.Path:
         folder = self.scene_dir / self.images_dir
@@ -382,6 +394,10 @@ class SceneReader:
             "mask": mask,
             "object_mask": object_mask,
             "view_ids": np.array(view_ids, np.int32),
+            # The reference camera in full precision, for the cam file written with the maps.
+            "ref_K64": K[0].copy(),
+            "ref_E64": E[0].copy(),
+            "ref_depth_range64": (float(dmin), float(dmax)),
             "scene": self.name,
             "ref_id": int(ref_id),
             "gt_error": gt_error,
@@ -548,14 +564,16 @@ def _write_view(paths: dict, sample: dict, maps: dict, out_shape) -> None:
     """Network outputs, cam and image of one view (each file atomically)."""
     H, W = sample["images"].shape[1:3]
     h, w = out_shape
-    K = sample["K"][0].astype(np.float64)
+    K = np.asarray(sample.get("ref_K64", sample["K"][0]), np.float64)
+    E = np.asarray(sample.get("ref_E64", sample["E"][0]), np.float64)
     if (h, w) != (H, W):  # a model whose depth is coarser than its input: K for the depth map
         K = layouts.scale_intrinsics(K, w / W, h / H)
     image = sample["image_uint8"]
     if image.shape[:2] != (h, w):
         image = layouts.resize_views([image], K[None], None, h, w)[0][0]
-    dmin, dmax = (float(x) for x in sample["depth_range"])
-    _atomic(paths["cam"], lambda p: io.write_cam(p, sample["E"][0].astype(np.float64), K, dmin, dmax))
+    dmin, dmax = sample.get("ref_depth_range64", sample["depth_range"])
+    dmin, dmax = float(dmin), float(dmax)
+    _atomic(paths["cam"], lambda p: io.write_cam(p, E, K, dmin, dmax))
     _atomic(paths["image"], lambda p: io.write_image(p, image))
     if sample["object_mask"] is not None:
         m = sample["object_mask"]
@@ -570,7 +588,8 @@ def _write_view(paths: dict, sample: dict, maps: dict, out_shape) -> None:
 def infer_scene(predict: Predictor, variables, dataset_or_scene_dir, *, num_views: int | None, height: int | None,
                 width: int | None, key: jax.Array, out_dir, skip_existing: bool = True, progress: bool = True,
                 pictures: bool = True, error_max: float | None = None,
-                log: Callable[[str], None] | None = None) -> SceneReport:
+                log: Callable[[str], None] | None = None,
+                draws: Callable[[int, int, int], np.ndarray] | None = None) -> SceneReport:
     """Run ``predict`` on every reference view of one scene and write the outputs (module doc).
 
     Args:
@@ -588,6 +607,9 @@ def infer_scene(predict: Predictor, variables, dataset_or_scene_dir, *, num_view
       pictures: write the colour pictures.
       error_max: the error picture's full scale, depth units (default 2 % of the depth range).
       log: receives one line per view (default: ``tqdm.write``).
+      draws: PatchmatchNet only: ``draws(position, H, W)`` gives the view's initial uniform draw
+        in place of the key, ``position`` being the view's index in ``pair.txt`` order (e.g.
+        :class:`ds_pmnet_jax.torch_rng.OfficialEvalDraws`, the official run's torch stream).
 
     Returns:
       :class:`SceneReport`. A scene whose ``pair.txt`` is unreadable raises ``ValueError``.
@@ -598,6 +620,7 @@ def infer_scene(predict: Predictor, variables, dataset_or_scene_dir, *, num_view
     log = log or tqdm.write
     report = SceneReport(reader.name, out_dir)
     variables = jax.device_put(variables)
+    position = {int(ref): i for i, (ref, _) in enumerate(reader.pairs)}
     bar = tqdm(reader.view_ids, desc=reader.name, unit="view", disable=not progress)
     for vid in bar:
         paths = view_output_paths(out_dir, vid)
@@ -619,8 +642,10 @@ def infer_scene(predict: Predictor, variables, dataset_or_scene_dir, *, num_view
             report.failures.append(ViewFailure(vid, "ground truth", e.file, e.message))
         try:
             t0 = time.perf_counter()
+            randomness = jax.random.fold_in(key, vid) if draws is None else \
+                draws(position[vid], *sample["images"].shape[1:3])
             out = predict(variables, sample["images"][None], sample["K"][None], sample["E"][None],
-                          sample["depth_range"][None], jax.random.fold_in(key, vid))
+                          sample["depth_range"][None], randomness)
             maps = {k: np.asarray(v[0]) for k, v in out.items()}  # blocks until computed
             forward = time.perf_counter() - t0
         except Exception as e:  # a forward failure of one view must not stop the scene

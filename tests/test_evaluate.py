@@ -28,6 +28,7 @@ from conftest import REPO_ROOT, shared_path
 from ds_pmnet_jax import checkpoints, evaluate, fusion, inference, viz
 from ds_pmnet_jax import config as config_lib
 from ds_pmnet_jax.data import io, layouts, synthetic
+from ds_pmnet_jax.models.ds_pmnet import DSPMNetConfig
 from ds_pmnet_jax.models.patchmatchnet import PatchmatchNetConfig, params_from_state_dict
 
 CONFIG = str(REPO_ROOT / "configs" / "patchmatchnet_dtu.py")
@@ -118,9 +119,11 @@ def test_every_output_matches_an_independent_route(first_run, weights, scenes, c
         np.testing.assert_array_equal(depth, ref[vid]["depth"])
         np.testing.assert_array_equal(conf, ref[vid]["confidence"])
         assert not paths["uncertainty"].exists() and not paths["picture_flow"].exists()  # PatchmatchNet has neither
-        cam = io.read_cam(paths["cam"])
-        np.testing.assert_array_equal(cam.intrinsic, ref[vid]["sample"]["K"][0].astype(np.float64))
-        np.testing.assert_array_equal(cam.extrinsic, ref[vid]["sample"]["E"][0].astype(np.float64))
+        # The cam written beside the maps is the scene's own, in full precision (native size: no scaling).
+        cam, scene_cam = io.read_cam(paths["cam"]), io.read_cam(scenes["good"] / "cams" / f"{vid:08d}_cam.txt")
+        np.testing.assert_array_equal(cam.intrinsic, scene_cam.intrinsic)
+        np.testing.assert_array_equal(cam.extrinsic, scene_cam.extrinsic)
+        assert (cam.depth_min, cam.depth_max) == (scene_cam.depth_min, scene_cam.depth_max)
         np.testing.assert_array_equal(io.read_image(paths["image"]), gt_scene.images[vid])
         # Pictures: right shape, and exactly what viz makes of the maps.
         for name in ("depth", "confidence", "error"):
@@ -134,7 +137,8 @@ def test_every_output_matches_an_independent_route(first_run, weights, scenes, c
 
     # The fused cloud equals fusion.fuse on the in-memory maps with the overridden DTU preset.
     points, colors = fusion.read_ply(out / "fused.ply")
-    cams = {v: (ref[v]["sample"]["K"][0].astype(np.float64), ref[v]["sample"]["E"][0].astype(np.float64)) for v in ids}
+    scene_cams = {v: io.read_cam(scenes["good"] / "cams" / f"{v:08d}_cam.txt") for v in ids}
+    cams = {v: (c.intrinsic, c.extrinsic) for v, c in scene_cams.items()}
     config = fusion.FusionConfig(1.0, 0.01, 1, 0.3, 10)
     expected = fusion.fuse({v: ref[v]["depth"] for v in ids}, {v: ref[v]["confidence"] for v in ids},
                            {v: gt_scene.images[v] for v in ids}, cams, gt_scene.pairs, config, progress=False)
@@ -262,6 +266,12 @@ def test_reader_matches_the_dataset_and_flow_grid(tmp_path):
             a, b = ds[i], reader.load(ds.items()[i][1])
             for k in ("images", "K", "E", "depth_range", "depth_gt", "mask", "view_ids"):
                 np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    # A subset of reference views, in pair.txt order; an unknown one names pair.txt.
+    assert inference.SceneReader(scene_dir, num_views=3, views=(3, 1)).view_ids == [1, 3]
+    with pytest.raises(ValueError, match=r"pair.txt: no reference view \[7\]"):
+        inference.SceneReader(scene_dir, num_views=3, views=(1, 7))
+    assert evaluate.main(["--config", CONFIG, "--init", "random", "--scene", str(scene_dir), "--out",
+                          str(tmp_path / "o"), "--views", "1,x"]) == 2
     # The flow picture tiles each field's colour wheel on one common scale, row-major.
     flow = np.random.default_rng(0).normal(size=(5, 4, 6, 2))
     grid = inference.flow_picture(flow)
@@ -280,6 +290,10 @@ def test_eval_config_and_random_init_shapes(weights):
     assert config_lib.apply_override(dtu, "fusion.num_sources=5").fusion.num_sources == 5
     with pytest.raises(ValueError, match="fusion must be one of"):
         evaluate.EvalConfig(fusion="nope")
+    with pytest.raises(ValueError, match="draws must be"):
+        evaluate.EvalConfig(draws="torch")
+    with pytest.raises(ValueError, match="the model is a DSPMNetConfig"):
+        evaluate.EvalConfig(model=DSPMNetConfig(), draws="official_eval")
     with pytest.raises(ValueError, match="no inference for model config type FusionConfig"):
         inference.make_predict_fn(fusion.FusionConfig())
     # --init random gives exactly the checkpoint's tree (traced, not compiled: cheap).
@@ -300,14 +314,6 @@ def test_random_init_runs_end_to_end(scenes, tmp_path):
     assert depth.shape == (H, W) and np.isfinite(depth).all()
 
 
-# The random initialisation decides where sparse, isolated points land: two of our own runs
-# (seed 0 and seed 1, otherwise identical) have a 1.5 mm occupancy IoU of 0.888 with each other,
-# and 0.890 / 0.887 with the official cloud (which came from yet another draw). The issue's
-# 0.95 lies above that floor, so it is not reachable with a different draw; we require the
-# floor minus a margin, and the per-view mask fractions, which a draw barely moves.
-_IOU_FLOOR = 0.87
-
-
 @pytest.mark.slow
 def test_dtu_scan24_matches_the_official_fused_cloud(tmp_path):
     """The PatchmatchNet issue's acceptance check: 49 views at 800x600, 5 views each, the
@@ -321,8 +327,11 @@ def test_dtu_scan24_matches_the_official_fused_cloud(tmp_path):
 
     assert convert.main([str(shared_path("reference", "patchmatchnet", "model_000007.ckpt")), str(ckpt)]) == 0
     start = time.perf_counter()
+    # The official run's own random draws (torch_rng.OfficialEvalDraws): with another draw,
+    # sparse isolated points land elsewhere (two of our runs with JAX seeds 0 and 1 had a voxel
+    # IoU of only 0.888 with each other).
     rc = evaluate.main(["--config", CONFIG, "--checkpoint", str(ckpt), "--scene", str(scene),
-                        "--out", str(tmp_path / "out"), "--no-progress"])
+                        "--out", str(tmp_path / "out"), "--no-progress", "draws=official_eval"])
     elapsed = time.perf_counter() - start
     assert rc == 0
     report = _read_report(tmp_path / "out", "dtu_scan24")
@@ -335,8 +344,9 @@ def test_dtu_scan24_matches_the_official_fused_cloud(tmp_path):
           f"{stats['fused_points_full']:,}); 1.5 mm voxel IoU {iou:.4f}; evaluate.py {elapsed:.0f} s "
           f"(forward median {np.median(forward):.2f} s, fusion {report['fusion_s']:.0f} s)")
     assert len(report["inferred"]) == 49 and report["failures"] == []
-    assert abs(ratio - 1) <= 0.05
-    assert iou >= _IOU_FLOOR
+    # The issue asks for 5 % and 0.95; with the official draws we measured +0.001 % and 0.9991.
+    assert abs(ratio - 1) <= 0.005
+    assert iou >= 0.98
     diffs = {k: [] for k in ("geo", "photo", "final")}
     for entry in stats["per_view_mask_fraction"]:
         ours = report["fusion_per_view"][str(entry["view"])]
@@ -344,6 +354,6 @@ def test_dtu_scan24_matches_the_official_fused_cloud(tmp_path):
             diffs[k].append(ours[k] - entry[k])
     for k, d in diffs.items():
         print(f"per-view {k} mask fraction: max |ours - official| {np.abs(d).max():.4f}")
-        assert np.abs(d).max() <= 0.01, k
+        assert np.abs(d).max() <= 0.002, k  # measured 1e-4
     mean_final = np.mean([report["fusion_per_view"][str(e["view"])]["final"] for e in stats["per_view_mask_fraction"]])
     assert abs(mean_final - stats["mean_final_mask_fraction"]) <= 1e-3

@@ -15,7 +15,9 @@ from ds_pmnet_jax.data import synthetic as syn
 
 @pytest.fixture(scope="module")
 def scene():
-    return syn.make_scene(syn.SceneConfig(height=128, width=160, num_views=7))
+    # A 7-camera grid rather than the arc: every part of the surface that a camera sees is also
+    # seen by the min_consistent + 1 views the filter asks for, so the whole surface can be reconstructed.
+    return syn.make_scene(syn.SceneConfig(height=128, width=160, num_views=7, layout="grid"))
 
 
 def _inputs(scene, depths=None):
@@ -53,15 +55,14 @@ def test_fusion_of_exact_depth_is_accurate_and_complete(scene):
     depth_span = scene.depth_range[1] - scene.depth_range[0]
     acc, _ = cKDTree(surface).query(cloud.points)
     comp, _ = cKDTree(cloud.points).query(surface)
-    # The filter needs the reference plus min_consistent agreeing sources, so only surface seen
-    # by at least that many views can be reconstructed; completeness is measured on that part.
+    # The filter needs the reference plus min_consistent agreeing sources: surface seen by fewer
+    # views cannot be reconstructed (printed for the record; the assertion is over all of it).
     seen = _visibility(scene, surface) >= config.min_consistent + 1
-    print(f"\nexact depth: {len(cloud)} points; accuracy {acc.mean():.5f}, completeness {comp[seen].mean():.5f} "
-          f"over the {seen.mean():.1%} of the surface seen by >= {config.min_consistent + 1} views "
-          f"({comp.mean():.5f} over all of it); 1% of the depth range = {0.01 * depth_span:.5f}")
+    print(f"\nexact depth: {len(cloud)} points; accuracy {acc.mean():.5f}, completeness {comp.mean():.5f} "
+          f"over every surface sample ({comp[seen].mean():.5f} over the {seen.mean():.1%} seen by "
+          f">= {config.min_consistent + 1} views); 1% of the depth range = {0.01 * depth_span:.5f}")
     assert acc.mean() < 0.01 * depth_span
-    assert comp[seen].mean() < 0.01 * depth_span
-    assert seen.mean() > 0.7
+    assert comp.mean() < 0.01 * depth_span
     # Bookkeeping: every view fused, counts and ids agree, confidence 1 passes everything.
     assert sorted(cloud.per_view) == list(range(7)) and cloud.skipped == []
     assert sum(s["kept"] for s in cloud.per_view.values()) == len(cloud) == len(cloud.colors)

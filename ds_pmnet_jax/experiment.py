@@ -1,0 +1,258 @@
+"""The experiment (training run) config: frozen dataclasses, one section per concern.
+
+A config file in ``configs/`` returns an :class:`ExperimentConfig` from ``get_config()``;
+``python train.py --config FILE --workdir DIR key=value ...`` applies dotted overrides
+(``optim.learning_rate=5e-4``, ``train.num_steps=20``, ``model.propagation=fixed``) with
+:func:`ds_pmnet_jax.config.load_config`, and the run writes the resolved config to
+``DIR/config.json`` (:func:`ds_pmnet_jax.config.save_json`).
+
+Units: learning rates per step; epochs count passes over the training set (``steps_per_epoch =
+len(train set) // optim.batch_size``, the last incomplete batch of an epoch is dropped); step
+counts are global optimiser steps; depth thresholds are in the dataset's depth units.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+from ds_pmnet_jax.models.ds_pmnet import DSPMNetConfig
+
+__all__ = [
+    "SyntheticConfig",
+    "DataConfig",
+    "OptimConfig",
+    "LossConfig",
+    "CheckpointConfig",
+    "ValConfig",
+    "TrainConfig",
+    "ExperimentConfig",
+    "DATA_KINDS",
+]
+
+DATA_KINDS = ("synthetic", "dtu", "blendedmvs", "folder")
+
+
+@dataclasses.dataclass(frozen=True)
+class SyntheticConfig:
+    """Procedural scenes (``ds_pmnet_jax.data.synthetic``) generated into the workdir.
+
+    Attributes:
+      num_train_scenes, num_val_scenes: scene counts; every view of a scene is a reference, so a
+        scene gives ``num_views`` samples.
+      seed: generator seed; the validation scenes use ``seed + 1`` so they never repeat a
+        training scene.
+      height, width: rendered size (multiples of 8).
+      num_views: cameras rendered per scene (at least ``DataConfig.num_views``).
+    """
+
+    num_train_scenes: int = 24
+    num_val_scenes: int = 2
+    seed: int = 0
+    height: int = 128
+    width: int = 160
+    num_views: int = 5
+
+    def __post_init__(self):
+        if self.num_train_scenes < 1 or self.num_val_scenes < 0:
+            raise ValueError(f"SyntheticConfig: need >= 1 training scene and >= 0 validation scenes, got "
+                             f"{self.num_train_scenes}, {self.num_val_scenes}")
+        if self.num_views < 2:
+            raise ValueError(f"SyntheticConfig.num_views must be >= 2, got {self.num_views}")
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """Where the samples come from. (Checks that involve two fields, e.g. height and width, are
+    made when the data sets are built, so dotted overrides can be given in any order.)
+
+    Attributes:
+      kind: ``"synthetic"`` (generated into ``WORKDIR/data`` unless ``root`` is given),
+        ``"dtu"`` (``DTUTrainDataset``), ``"blendedmvs"`` (``BlendedMVSDataset``) or
+        ``"folder"`` (``TestFolderDataset``: the MVSNet test layout with ``depth_gt/``).
+      root: the dataset root ("" for synthetic: ``WORKDIR/data``).
+      train_list, val_list: scan / scene list files (one name per line). For ``folder`` an empty
+        train list means every scene folder under ``root``; an empty ``val_list`` means no
+        validation (except for synthetic data, which has its own validation scenes).
+      val_root: root of the validation scenes when they live elsewhere ("" = ``root``).
+      num_views: V, reference included.
+      height, width: resize every view to this size (None: the native size, cropped to a
+        multiple of 8).
+      random_subset: draw the V-1 sources of each sample from its ``random_subset_top_k`` best
+        pair.txt sources (seeded by the experiment seed and the sample index) instead of the
+        best V-1.
+      light_idx, val_light_idx: DTU lighting of the training / validation samples, 0..6 or
+        ``"all"`` (seven samples per view).
+      dtu_cams_dir, dtu_depth_source: ``DTUTrainDataset`` options.
+      blendedmvs_masked: read BlendedMVS's ``*_masked.jpg`` images.
+      use_object_mask: AND the layout's object mask (DTU ``depth_visual``) into the loss mask.
+      num_workers: loader threads per batch; prefetch: batches prepared ahead.
+      synthetic: the generator settings (``kind == "synthetic"``).
+    """
+
+    kind: str = "synthetic"
+    root: str = ""
+    train_list: str = ""
+    val_list: str = ""
+    val_root: str = ""
+    num_views: int = 3
+    height: Any = None
+    width: Any = None
+    random_subset: bool = False
+    random_subset_top_k: int = 10
+    light_idx: Any = 3
+    val_light_idx: Any = 3
+    dtu_cams_dir: str = "Cameras"
+    dtu_depth_source: str = "auto"
+    blendedmvs_masked: bool = False
+    use_object_mask: bool = True
+    num_workers: int = 2
+    prefetch: int = 2
+    synthetic: SyntheticConfig = SyntheticConfig()
+
+    def __post_init__(self):
+        if self.kind not in DATA_KINDS:
+            raise ValueError(f"DataConfig.kind must be one of {DATA_KINDS}, got {self.kind!r}")
+        if self.num_views < 2:
+            raise ValueError(f"DataConfig.num_views must be >= 2 (a reference and a source), got {self.num_views}")
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimConfig:
+    """Adam with a piecewise-constant schedule, a separate initial rate for the matcher.
+
+    Attributes:
+      batch_size: the global batch (split over every device of every process).
+      learning_rate: initial rate of every parameter outside the matcher.
+      matcher_learning_rate: initial rate of the probabilistic matcher (the parameter subtrees
+        whose top-level name starts with ``matcher_prefix``: ``matcher1`` .. ``matcher4``).
+      epochs: the schedule's length in epochs (and the run's, unless ``train.num_steps`` is set).
+      decay_epochs, decay_factor: both rates are multiplied by ``decay_factor`` at the start of
+        each listed epoch (0-based: 5 means after five full epochs).
+      b1, b2, eps: Adam's moment decays and epsilon.
+      clip_global_norm: clip the gradient to this global norm first (0 = no clipping).
+    """
+
+    batch_size: int = 2
+    learning_rate: float = 1e-3
+    matcher_learning_rate: float = 1e-5
+    matcher_prefix: str = "matcher"
+    epochs: int = 16
+    decay_epochs: tuple = (5, 9, 13)
+    decay_factor: float = 0.2
+    b1: float = 0.9
+    b2: float = 0.999
+    eps: float = 1e-8
+    clip_global_norm: float = 0.0
+
+    def __post_init__(self):
+        if self.batch_size < 1:
+            raise ValueError(f"OptimConfig.batch_size must be >= 1, got {self.batch_size}")
+        if self.epochs < 1:
+            raise ValueError(f"OptimConfig.epochs must be >= 1, got {self.epochs}")
+        if list(self.decay_epochs) != sorted(set(self.decay_epochs)):
+            raise ValueError(f"OptimConfig.decay_epochs must be increasing, got {self.decay_epochs}")
+        if self.clip_global_norm < 0:
+            raise ValueError(f"OptimConfig.clip_global_norm must be >= 0, got {self.clip_global_norm}")
+
+
+@dataclasses.dataclass(frozen=True)
+class LossConfig:
+    """``L = lambda_depth L_depth + lambda_nll L_NLL`` (DESIGN.md §7); sigma1 is the model's."""
+
+    lambda_depth: float = 1.0
+    lambda_nll: float = 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class CheckpointConfig:
+    """Orbax checkpoints under ``WORKDIR/checkpoints``.
+
+    Attributes:
+      every_steps: save every this many steps (and at the end, and on SIGTERM / Ctrl-C).
+      keep: keep the latest this many checkpoints ...
+      keep_best: ... plus the best one by ``best_metric`` among the validated steps.
+      best_metric: a key of the validation metrics (``val/mae``, ``val/loss``, ``val/abs<2`` ...).
+      best_mode: ``"min"`` or ``"max"``.
+      async_save: write in a background thread (the step loop goes on meanwhile).
+    """
+
+    every_steps: int = 1000
+    keep: int = 3
+    keep_best: bool = True
+    best_metric: str = "val/mae"
+    best_mode: str = "min"
+    async_save: bool = True
+
+    def __post_init__(self):
+        if self.every_steps < 1 or self.keep < 1:
+            raise ValueError(f"CheckpointConfig: every_steps and keep must be >= 1, got {self.every_steps}, "
+                             f"{self.keep}")
+        if self.best_mode not in ("min", "max"):
+            raise ValueError(f"CheckpointConfig.best_mode must be 'min' or 'max', got {self.best_mode!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class ValConfig:
+    """The validation pass and the pictures.
+
+    Attributes:
+      every_steps: validate every this many steps (and at the end); 0 = never.
+      num_samples: validate on the first this many validation samples (0 = all).
+      batch_size: validation batch (0 = ``optim.batch_size``); the last batch is padded.
+      abs_thresholds, rel_thresholds: thresholds of ``metrics.depth_metrics`` (depth units;
+        fractions of the depth).
+      picture_every_steps: write depth / error / uncertainty PNGs of one fixed validation
+        sample every this many steps (0 = never).
+      picture_index: which validation sample.
+      error_max: full scale of the error picture in depth units (0 = 2 % of the depth range).
+      at_start: on a fresh start (not a resume), also validate the initial parameters at step 0,
+        so the log holds the before-and-after figures of the run.
+    """
+
+    every_steps: int = 1000
+    num_samples: int = 0
+    batch_size: int = 0
+    abs_thresholds: tuple = ()
+    rel_thresholds: tuple = (0.01, 0.02, 0.05)
+    picture_every_steps: int = 1000
+    picture_index: int = 0
+    error_max: float = 0.0
+    at_start: bool = True
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """The loop.
+
+    Attributes:
+      num_steps: stop after this many global steps (0 = ``optim.epochs`` epochs).
+      log_every_steps: JSONL / TensorBoard / progress-bar interval.
+      progress: show a tqdm bar (process 0 only).
+      init_from: a checkpoint (an export or a training workdir, read by
+        ``ds_pmnet_jax.checkpoints.load_variables``) whose params and batch_stats start a new
+        run (fine-tuning). Ignored when the workdir already has a checkpoint (resume wins).
+      compilation_cache_dir: a persistent JAX compilation cache folder ("" = none), so a
+        restarted run does not compile again.
+    """
+
+    num_steps: int = 0
+    log_every_steps: int = 10
+    progress: bool = True
+    init_from: str = ""
+    compilation_cache_dir: str = ""
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperimentConfig:
+    """A whole training run. ``seed`` is the one base seed: the initial parameters, the per-step
+    PRNG keys (``fold_in(key, step)``) and the data order all derive from it."""
+
+    model: DSPMNetConfig = DSPMNetConfig()
+    data: DataConfig = DataConfig()
+    optim: OptimConfig = OptimConfig()
+    loss: LossConfig = LossConfig()
+    checkpoint: CheckpointConfig = CheckpointConfig()
+    val: ValConfig = ValConfig()
+    train: TrainConfig = TrainConfig()
+    seed: int = 0

@@ -1,0 +1,671 @@
+"""The training loop and its command line.
+
+Usage (the top-level ``train.py`` calls :func:`main`)::
+
+    python train.py --config configs/synthetic_cpu.py --workdir runs/synthetic [key=value ...]
+    python -m ds_pmnet_jax.train --config configs/dtu.py --workdir runs/dtu data.root=/data/dtu_training
+
+Overrides are dotted paths into :class:`ds_pmnet_jax.experiment.ExperimentConfig`
+(``train.num_steps=20``, ``optim.batch_size=4``, ``model.propagation=fixed``). Running the same
+command again resumes from the workdir's latest checkpoint. Several hosts: add
+``--coordinator_address HOST:PORT --num_processes N --process_id I`` on every host (or set
+``DS_PMNET_COORDINATOR_ADDRESS``, ``DS_PMNET_NUM_PROCESSES``, ``DS_PMNET_PROCESS_ID``; or
+``--distributed_auto`` on a managed cluster); see ``ds_pmnet_jax.training``.
+
+The workdir (written by process 0)::
+
+    config.json                 the resolved ExperimentConfig (config.save_json)
+    checkpoints/<step>/default  Orbax StandardSave of {"params", "batch_stats", "opt_state",
+                                "step", "skipped", "data_step"} (+ metrics/ for validated steps);
+                                checkpoints/deleted/ briefly holds steps being deleted
+    metrics.jsonl               one JSON object per line: train records ("train/loss", "train/lr",
+                                "steps_per_s", ...), validation records ("val/mae", ...) and
+                                events ("event": "start" | "resume" | "interrupted" | "failed" |
+                                "end"), each
+                                with "step" (optimiser steps done)
+    tensorboard/events.out.tfevents.*   the same scalars for TensorBoard
+    pictures/<step>_<what>.png  depth, GT, error, uncertainty, confidence, flow of one fixed
+                                validation sample
+    data/                       the generated synthetic scenes (synthetic data only)
+
+A SIGTERM or Ctrl-C ends the run at the next step boundary after saving a checkpoint (a second
+Ctrl-C stops at once, and saves too); an exception in the loop (a data error, a broken
+terminal) saves the last whole state before it propagates. On resume the records after the restored step are dropped from
+metrics.jsonl, so it reads as one uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import pathlib
+import signal
+import socket
+import struct
+import sys
+import threading
+import time
+from typing import Any
+
+import jax
+import numpy as np
+from tqdm import tqdm
+
+from ds_pmnet_jax import config as config_lib
+from ds_pmnet_jax import metrics as metrics_lib
+from ds_pmnet_jax import training, viz
+from ds_pmnet_jax.data import layouts, pipeline, synthetic
+from ds_pmnet_jax.experiment import ExperimentConfig
+from ds_pmnet_jax.models.ds_pmnet import DSPMNet
+
+__all__ = [
+    "build_datasets",
+    "prepare_sample",
+    "crc32c",
+    "masked_crc32c",
+    "encode_event",
+    "EventWriter",
+    "MetricsLog",
+    "write_pictures",
+    "train_and_evaluate",
+    "main",
+]
+
+
+# ---------------------------------------------------------------------------------------------
+# Data
+# ---------------------------------------------------------------------------------------------
+
+
+class _First:
+    """The first ``n`` samples of a dataset."""
+
+    def __init__(self, dataset, n: int):
+        self.dataset, self.n = dataset, min(int(n), len(dataset))
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, i: int) -> dict:
+        if not 0 <= i < self.n:
+            raise IndexError(i)
+        return self.dataset[i]
+
+
+def _generate_synthetic(root: pathlib.Path, cfg: ExperimentConfig, progress: bool) -> None:
+    """Write ``root/train`` and ``root/val`` unless their ``scene_list.txt`` (written last) exists."""
+    syn = cfg.data.synthetic
+    scene = synthetic.SceneConfig(height=syn.height, width=syn.width, num_views=syn.num_views)
+    for name, count, seed in (("train", syn.num_train_scenes, syn.seed), ("val", syn.num_val_scenes, syn.seed + 1)):
+        if count and not (root / name / "scene_list.txt").is_file():
+            synthetic.make_dataset(root / name, count, seed, scene, progress=progress)
+
+
+def build_datasets(cfg: ExperimentConfig, workdir) -> tuple[Any, Any]:
+    """``(train, val)`` datasets of ``cfg.data`` (``val`` None when there is no validation set).
+
+    Synthetic data is generated into ``data.root`` (default ``WORKDIR/data``) by process 0 the
+    first time; the other processes wait for it.
+    """
+    d = cfg.data
+    if (d.height is None) != (d.width is None):
+        raise ValueError("data.height and data.width: give both, or neither")
+    subset_seed = cfg.seed if d.random_subset else None
+    common = dict(num_views=d.num_views, height=d.height, width=d.width, random_subset_top_k=d.random_subset_top_k)
+    if d.kind == "synthetic":
+        if d.synthetic.num_views < d.num_views:
+            raise ValueError(f"data.synthetic.num_views = {d.synthetic.num_views} renders fewer views than "
+                             f"data.num_views = {d.num_views}")
+        root = pathlib.Path(d.root) if d.root else pathlib.Path(workdir) / "data"
+        if jax.process_index() == 0:
+            _generate_synthetic(root, cfg, progress=cfg.train.progress)
+        if jax.process_count() > 1:
+            from jax.experimental import multihost_utils
+
+            multihost_utils.sync_global_devices("ds_pmnet synthetic data")
+        train = layouts.TestFolderDataset(root / "train", require_gt=True, random_subset_seed=subset_seed, **common)
+        val = (layouts.TestFolderDataset(root / "val", require_gt=True, **common)
+               if d.synthetic.num_val_scenes else None)
+        return train, val
+    if not d.root:
+        raise ValueError(f"data.root must name the {d.kind} data set")
+    val_root = d.val_root or d.root
+    if d.kind == "dtu":
+        if not d.train_list:
+            raise ValueError("data.train_list must name the DTU training scan list")
+        kw = dict(cams_dir=d.dtu_cams_dir, depth_source=d.dtu_depth_source, **common)
+        train = layouts.DTUTrainDataset(d.root, scan_list=d.train_list, light_idx=d.light_idx,
+                                        random_subset_seed=subset_seed, **kw)
+        val = (layouts.DTUTrainDataset(val_root, scan_list=d.val_list, light_idx=d.val_light_idx, **kw)
+               if d.val_list else None)
+        return train, val
+    if d.kind == "blendedmvs":
+        if not d.train_list:
+            raise ValueError("data.train_list must name the BlendedMVS training scene list")
+        train = layouts.BlendedMVSDataset(d.root, scene_list=d.train_list, use_masked=d.blendedmvs_masked,
+                                          random_subset_seed=subset_seed, **common)
+        val = (layouts.BlendedMVSDataset(val_root, scene_list=d.val_list, use_masked=d.blendedmvs_masked, **common)
+               if d.val_list else None)
+        return train, val
+    # folder
+    train = layouts.TestFolderDataset(d.root, scenes=d.train_list or None, require_gt=True,
+                                      random_subset_seed=subset_seed, **common)
+    val = None
+    if d.val_list or d.val_root:
+        val = layouts.TestFolderDataset(val_root, scenes=d.val_list or None, require_gt=True, **common)
+    return train, val
+
+
+def prepare_sample(sample: dict, use_object_mask: bool) -> dict:
+    """The model arrays of a layout sample (:data:`training.BATCH_KEYS`); ``mask`` becomes the
+    loss mask, ANDed with ``object_mask`` when asked."""
+    out = {k: sample[k] for k in training.BATCH_KEYS}
+    if use_object_mask:
+        out["mask"] = sample["mask"] & sample["object_mask"]
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# TensorBoard event files (TFRecord framing around hand-encoded Event protobufs)
+# ---------------------------------------------------------------------------------------------
+
+
+def _crc32c_table() -> list[int]:
+    poly = 0x82F63B78  # Castagnoli, reflected
+    table = []
+    for n in range(256):
+        c = n
+        for _ in range(8):
+            c = (c >> 1) ^ poly if c & 1 else c >> 1
+        table.append(c)
+    return table
+
+
+_CRC32C_TABLE = _crc32c_table()
+
+
+def crc32c(data: bytes) -> int:
+    """CRC-32C (Castagnoli) of ``data``, as TFRecord uses it."""
+    crc = 0xFFFFFFFF
+    table = _CRC32C_TABLE
+    for byte in data:
+        crc = table[(crc ^ byte) & 0xFF] ^ (crc >> 8)
+    return crc ^ 0xFFFFFFFF
+
+
+def masked_crc32c(data: bytes) -> int:
+    """TFRecord's masked CRC: ``rotate_right(crc, 15) + 0xa282ead8`` (mod 2^32)."""
+    crc = crc32c(data)
+    return (((crc >> 15) | (crc << 17)) + 0xA282EAD8) & 0xFFFFFFFF
+
+
+def _tfrecord(data: bytes) -> bytes:
+    length = struct.pack("<Q", len(data))
+    return length + struct.pack("<I", masked_crc32c(length)) + data + struct.pack("<I", masked_crc32c(data))
+
+
+def _varint(n: int) -> bytes:
+    if n < 0:
+        n += 1 << 64  # int64 two's complement, as protobuf encodes negative int64
+    out = bytearray()
+    while True:
+        low, n = n & 0x7F, n >> 7
+        out.append(low | 0x80 if n else low)
+        if not n:
+            return bytes(out)
+
+
+def _length_delimited(field: int, payload: bytes) -> bytes:
+    return _varint(field << 3 | 2) + _varint(len(payload)) + payload
+
+
+def encode_event(wall_time: float, step: int, *, file_version: str | None = None,
+                 scalars: dict[str, float] | None = None, session_start: bool = False) -> bytes:
+    """A serialized ``tensorflow.Event``.
+
+    Fields used (``event.proto`` / ``summary.proto``): ``wall_time`` 1 (double), ``step`` 2
+    (int64), then one of ``file_version`` 3 (string), ``summary`` 5 (``Summary``: repeated
+    ``value`` 1, each ``Value`` with ``tag`` 1 and ``simple_value`` 2 (float)) or ``session_log``
+    7 (``SessionLog`` with ``status`` 1 = START, which tells TensorBoard to drop the events
+    after ``step`` left by an interrupted run).
+    """
+    msg = _varint(1 << 3 | 1) + struct.pack("<d", float(wall_time)) + _varint(2 << 3 | 0) + _varint(int(step))
+    if file_version is not None:
+        msg += _length_delimited(3, file_version.encode("utf-8"))
+    if scalars:
+        values = b"".join(
+            _length_delimited(1, _length_delimited(1, tag.encode("utf-8")) + _varint(2 << 3 | 5)
+                              + struct.pack("<f", float(value)))
+            for tag, value in scalars.items())
+        msg += _length_delimited(5, values)
+    if session_start:
+        msg += _length_delimited(7, _varint(1 << 3 | 0) + _varint(1))
+    return msg
+
+
+class EventWriter:
+    """Appends scalar events to ``logdir/events.out.tfevents.<time>.<host>.<pid>`` (flushed per write)."""
+
+    def __init__(self, logdir):
+        logdir = pathlib.Path(logdir)
+        logdir.mkdir(parents=True, exist_ok=True)
+        now = time.time()
+        self.path = logdir / f"events.out.tfevents.{int(now)}.{socket.gethostname()}.{os.getpid()}"
+        self._file = open(self.path, "ab")
+        self._write(encode_event(now, 0, file_version="brain.Event:2"))
+
+    def _write(self, event: bytes) -> None:
+        self._file.write(_tfrecord(event))
+        self._file.flush()
+
+    def scalars(self, step: int, values: dict[str, float]) -> None:
+        finite = {k: float(v) for k, v in values.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
+        if finite:
+            self._write(encode_event(time.time(), step, scalars=finite))
+
+    def session_start(self, step: int) -> None:
+        """Mark a restart at ``step`` (TensorBoard discards older events with a larger step)."""
+        self._write(encode_event(time.time(), step, session_start=True))
+
+    def close(self) -> None:
+        self._file.close()
+
+
+class MetricsLog:
+    """``metrics.jsonl`` and TensorBoard scalars; a no-op unless ``enabled`` (process 0)."""
+
+    def __init__(self, workdir, enabled: bool = True):
+        self.enabled = enabled
+        self.path = pathlib.Path(workdir) / "metrics.jsonl"
+        self.tb = EventWriter(pathlib.Path(workdir) / "tensorboard") if enabled else None
+
+    def truncate_after(self, step: int) -> None:
+        """Drop records with ``"step" > step`` (left by a run that died after its last checkpoint)."""
+        if not self.enabled or not self.path.is_file():
+            return
+        keep = [line for line in self.path.read_text().splitlines()
+                if line.strip() and json.loads(line).get("step", 0) <= step]
+        self.path.write_text("".join(line + "\n" for line in keep))
+        self.tb.session_start(step)
+
+    def write(self, record: dict) -> None:
+        if not self.enabled:
+            return
+        with open(self.path, "a") as f:
+            f.write(json.dumps(record) + "\n")
+        if "event" not in record:
+            self.tb.scalars(int(record["step"]), {k: v for k, v in record.items() if "/" in k or k.endswith("_per_s")})
+
+    def close(self) -> None:
+        if self.tb is not None:
+            self.tb.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# Pictures and validation
+# ---------------------------------------------------------------------------------------------
+
+
+def write_pictures(folder, step: int, outputs: dict, sample: dict, error_max: float = 0.0) -> list[pathlib.Path]:
+    """PNGs of one sample's prediction: ``{step:07d}_{image,depth,depth_gt,error,uncertainty,
+    confidence,flow}.png``.
+
+    Args:
+      outputs: ``depth``, ``uncertainty``, ``confidence`` ``[H, W]`` and ``flow0 [H, W, 2]``.
+      sample: ``images [V, H, W, 3]``, ``depth_gt [H, W]``, ``mask [H, W]``, ``depth_range [2]``.
+      error_max: full scale of the error picture (depth units; 0 = 2 % of the depth range).
+    """
+    folder = pathlib.Path(folder)
+    dmin, dmax = (float(v) for v in sample["depth_range"])
+    valid = np.asarray(sample["mask"], bool) & (np.asarray(sample["depth_gt"]) > 0)
+    error_max = error_max if error_max > 0 else 0.02 * (dmax - dmin)
+    pictures = {
+        "image": np.rint(np.clip(np.asarray(sample["images"][0]), 0, 1) * 255).astype(np.uint8),
+        "depth": viz.colorize_depth(outputs["depth"], dmin, dmax),
+        "depth_gt": viz.colorize_depth(sample["depth_gt"], dmin, dmax, valid=valid),
+        "error": viz.colorize_error(np.asarray(outputs["depth"]) - sample["depth_gt"], error_max, valid=valid),
+        "uncertainty": viz.colorize_uncertainty(outputs["uncertainty"]),
+        "confidence": viz.colorize_confidence(outputs["confidence"]),
+        "flow": viz.flow_to_color(outputs["flow0"]),
+    }
+    paths = []
+    for name, rgb in pictures.items():
+        path = folder / f"{step:07d}_{name}.png"
+        viz.save_png(path, rgb)
+        paths.append(path)
+    return paths
+
+
+def _pool_depth_metrics(parts: list[dict], abs_thresholds, rel_thresholds) -> dict:
+    """Pixel-pooled metrics from per-batch ``depth_metrics`` results (weighted by ``num_valid``)."""
+    n = sum(p["num_valid"] for p in parts)
+    out = {"num_valid": n}
+    keys = ["mae", "absrel"] + [f"abs<{t:g}" for t in abs_thresholds] + [f"rel<{r:g}" for r in rel_thresholds]
+    for k in keys:
+        out[k] = sum(p[k] * p["num_valid"] for p in parts if p["num_valid"]) / n if n else float("nan")
+    squares = sum(p["rmse"] ** 2 * p["num_valid"] for p in parts if p["num_valid"])
+    out["rmse"] = math.sqrt(squares / n) if n else float("nan")
+    return out
+
+
+def _validate(state, eval_step, batches: training.ProcessBatches, mesh, cfg: ExperimentConfig) -> dict:
+    """The validation metrics ``{"val/mae", "val/rmse", "val/absrel", "val/abs<T", "val/rel<R",
+    "val/num_valid", "val/loss", "val/depth", "val/nll"}`` over every batch of ``batches``."""
+    per_batch, losses = [], []
+    keys = training.BATCH_KEYS + ("weight",)
+    for k in range(len(batches)):
+        gb = training.global_batch(batches[k], mesh, keys)
+        outputs, parts = eval_step(state, gb)
+        pred, gt, mask, weight = training.gather((outputs["depth"], gb["depth_gt"], gb["mask"], gb["weight"]))
+        real = weight > 0
+        per_batch.append(metrics_lib.depth_metrics(pred[real], gt[real], mask[real],
+                                                   abs_thresholds=cfg.val.abs_thresholds,
+                                                   rel_thresholds=cfg.val.rel_thresholds))
+        losses.append(jax.device_get(parts))
+    pooled = _pool_depth_metrics(per_batch, cfg.val.abs_thresholds, cfg.val.rel_thresholds)
+    out = {f"val/{k}": float(v) for k, v in pooled.items()}
+    for name in ("loss", "depth", "nll"):
+        out[f"val/{name}"] = float(np.mean([float(p[name]) for p in losses]))
+    return out
+
+
+def _pictures(state, eval_step, batches: training.ProcessBatches, mesh, cfg, folder, step: int) -> None:
+    index = min(cfg.val.picture_index, batches.n - 1)
+    k, row = divmod(index, batches.batch_size)
+    gb = training.global_batch(batches[k], mesh, training.BATCH_KEYS + ("weight",))
+    outputs, _ = eval_step(state, gb)
+    outputs, sample = training.gather((outputs, gb))
+    if jax.process_index() == 0:
+        write_pictures(folder, step, {k: v[row] for k, v in outputs.items()}, {k: v[row] for k, v in sample.items()},
+                       cfg.val.error_max)
+
+
+# ---------------------------------------------------------------------------------------------
+# The loop
+# ---------------------------------------------------------------------------------------------
+
+
+class _StopRequest:
+    """Turns SIGTERM / SIGINT into a flag the loop checks between steps (a second SIGINT raises
+    KeyboardInterrupt at once). Handlers are installed only from the main thread."""
+
+    def __init__(self):
+        self.signum = 0
+        self._previous = {}
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                self._previous[sig] = signal.signal(sig, self._handle)
+
+    def _handle(self, signum, frame):
+        if self.signum and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.signum = signum
+
+    def requested(self) -> bool:
+        flag = self.signum != 0
+        if jax.process_count() > 1:  # stop together, or the checkpoint barrier would hang
+            from jax.experimental import multihost_utils
+
+            flag = bool(np.any(multihost_utils.process_allgather(np.asarray(flag))))
+        return flag
+
+    def restore(self) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+
+def _init_from(state: training.TrainState, path: str, mesh) -> training.TrainState:
+    """Replace params and batch_stats by those of a checkpoint (fine-tuning)."""
+    from ds_pmnet_jax import checkpoints
+
+    variables, _ = checkpoints.load_variables(path)
+    for name in ("params", "batch_stats"):
+        ours = jax.tree_util.tree_structure(getattr(state, name))
+        theirs = jax.tree_util.tree_structure(variables[name])
+        if ours != theirs:
+            raise ValueError(f"{path}: the checkpoint's {name} do not match the model (different model config?)")
+        for a, b in zip(jax.tree_util.tree_leaves(getattr(state, name)), jax.tree_util.tree_leaves(variables[name])):
+            if a.shape != b.shape:
+                raise ValueError(f"{path}: a {name} array is {b.shape} in the checkpoint, {a.shape} in the model")
+    repl = training.replicated(mesh)
+    cast = lambda new, old: jax.device_put(np.asarray(new, old.dtype), repl)  # noqa: E731
+    return state.replace(params=jax.tree_util.tree_map(cast, variables["params"], state.params),
+                         batch_stats=jax.tree_util.tree_map(cast, variables["batch_stats"], state.batch_stats))
+
+
+def _mean_records(pending: list[dict]) -> dict:
+    host = jax.device_get(pending)
+    out = {f"train/{k}": float(np.mean([float(m[k]) for m in host])) for k in host[0]}
+    out["train/skipped"] = float(host[-1]["skipped"])  # a running count, not a mean
+    return out
+
+
+def train_and_evaluate(config: ExperimentConfig, workdir) -> dict:
+    """Train (or resume) ``config`` in ``workdir``; see the module docstring for what it writes.
+
+    Returns:
+      A summary: ``step`` (steps done), ``skipped``, ``interrupted`` (a signal ended it),
+      ``signal`` (its number, 0 if none), ``resumed_from`` (the restored step or None),
+      ``train`` (the last logged train record),
+      ``val`` (the last validation metrics, or None), ``first_val`` (those of the initial
+      parameters, when ``val.at_start`` ran them), ``best_step``, ``first_step_s`` (the first
+      step of this launch, compile included) and ``step_s`` (mean seconds per later step).
+    """
+    workdir = pathlib.Path(workdir).absolute()
+    workdir.mkdir(parents=True, exist_ok=True)
+    if config.train.compilation_cache_dir:
+        jax.config.update("jax_compilation_cache_dir", str(config.train.compilation_cache_dir))
+    is_main = jax.process_index() == 0
+    if is_main:
+        config_lib.save_json(config, workdir / "config.json")
+    train_ds, val_ds = build_datasets(config, workdir)
+    if val_ds is not None and config.val.num_samples:
+        val_ds = _First(val_ds, config.val.num_samples)
+
+    mesh = training.make_mesh()
+    batch_size = config.optim.batch_size
+    training.check_batch_size(batch_size, mesh)
+    steps_per_epoch = len(train_ds) // batch_size
+    if steps_per_epoch == 0:
+        raise ValueError(f"the training set has {len(train_ds)} samples, fewer than one batch of {batch_size}")
+    total = config.train.num_steps or config.optim.epochs * steps_per_epoch
+    views, height, width = train_ds[0]["images"].shape[:3]
+
+    model = DSPMNet(config.model)
+    tx = training.make_optimizer(config.optim, steps_per_epoch)
+    schedule = training.piecewise_schedule(config.optim.learning_rate, steps_per_epoch, config.optim.decay_epochs,
+                                           config.optim.decay_factor)
+    base = jax.random.key(config.seed)
+    params_key, step_key, eval_key = (jax.random.fold_in(base, i) for i in range(3))
+    shape_kw = dict(num_views=views, height=height, width=width)
+
+    manager = training.make_checkpoint_manager(workdir / "checkpoints", config.checkpoint)
+    log = MetricsLog(workdir, enabled=is_main)
+    resumed_from = manager.latest_step()
+    if resumed_from is not None:
+        target = training.abstract_train_state(model, tx, mesh, **shape_kw)
+        state, data_step = training.restore_checkpoint(manager, target, resumed_from)
+        log.truncate_after(resumed_from)
+        log.write({"event": "resume", "step": resumed_from, "devices": jax.device_count(),
+                   "processes": jax.process_count()})
+    else:
+        state = training.create_train_state(model, tx, params_key, mesh, **shape_kw)
+        data_step = 0
+        if config.train.init_from:
+            state = _init_from(state, config.train.init_from, mesh)
+        log.write({"event": "start", "step": 0, "steps_per_epoch": steps_per_epoch, "total_steps": total,
+                   "devices": jax.device_count(), "processes": jax.process_count()})
+
+    train_step = training.make_train_step(model, tx, config.loss, step_key, mesh, schedule=schedule, donate=False)
+    val_batches = eval_step = None
+    if val_ds is not None and (config.val.every_steps or config.val.picture_every_steps):
+        val_bs = config.val.batch_size or batch_size
+        training.check_batch_size(val_bs, mesh)
+        transform = lambda s: prepare_sample(s, config.data.use_object_mask)  # noqa: E731
+        val_batches = training.ProcessBatches(val_ds, val_bs, shuffle=False, pad=True, transform=transform,
+                                              num_workers=config.data.num_workers)
+        eval_step = training.make_eval_step(model, config.loss, eval_key, mesh)
+
+    first_val = None
+    if val_batches is not None and config.val.every_steps and config.val.at_start and resumed_from is None:
+        first_val = _validate(state, eval_step, val_batches, mesh, config)
+        log.write(dict(first_val, step=0, time=time.time()))
+
+    batches = training.ProcessBatches(train_ds, batch_size, max(total, 1), seed=config.seed, shuffle=True,
+                                      transform=lambda s: prepare_sample(s, config.data.use_object_mask),
+                                      num_workers=config.data.num_workers)
+    step = int(jax.device_get(state.step))
+    bar = tqdm(total=total, initial=step, desc="train", unit="step", dynamic_ncols=True,
+               disable=not (is_main and config.train.progress))
+    stop = _StopRequest()
+    pending: list[dict] = []
+    last_train, last_val = None, None
+    first_step_s, later_times = None, []
+    interrupted = failed = False
+    log_every = max(config.train.log_every_steps, 1)
+
+    def due(every: int) -> bool:
+        return every > 0 and step % every == 0
+
+    def checkpoint(metrics=None):
+        return training.save_checkpoint(manager, state, data_step, metrics=metrics)
+
+    iterator = pipeline.batch_iterator(batches, batch_size=1, seed=0, shuffle=False, start_step=data_step,
+                                       prefetch=config.data.prefetch) if step < total else None
+    t_last = time.perf_counter()
+    steps_since = 0
+    try:
+        while step < total:
+            local = {k: v[0] for k, v in next(iterator).items()}
+            t0 = time.perf_counter()
+            state, m = train_step(state, training.global_batch(local, mesh))
+            step += 1
+            data_step += 1
+            steps_since += 1
+            pending.append(m)
+            if first_step_s is None:
+                jax.block_until_ready(m)
+                first_step_s = time.perf_counter() - t0
+                t_last = time.perf_counter()
+                steps_since = 0
+            bar.update(1)
+            if due(log_every) or step == total:
+                record = _mean_records(pending)
+                pending = []
+                now = time.perf_counter()
+                if steps_since:
+                    later_times.append((now - t_last) / steps_since)
+                    record["steps_per_s"] = steps_since / (now - t_last)
+                    record["samples_per_s"] = record["steps_per_s"] * batch_size
+                t_last, steps_since = now, 0
+                record.update(step=step, epoch=step / steps_per_epoch, time=time.time())
+                log.write(record)
+                last_train = record
+                bar.set_postfix(loss=f"{record['train/loss']:.4g}",
+                                samples_s=f"{record.get('samples_per_s', float('nan')):.3g}")
+            validated = False
+            if val_batches is not None and (due(config.val.every_steps) or (step == total and config.val.every_steps)):
+                last_val = _validate(state, eval_step, val_batches, mesh, config)
+                log.write(dict(last_val, step=step, time=time.time()))
+                checkpoint({k: v for k, v in last_val.items() if math.isfinite(v)})
+                validated = True
+                t_last, steps_since = time.perf_counter(), 0  # keep validation out of the throughput
+            if val_batches is not None and (due(config.val.picture_every_steps)
+                                            or (step == total and config.val.picture_every_steps)):
+                _pictures(state, eval_step, val_batches, mesh, config, workdir / "pictures", step)
+                t_last, steps_since = time.perf_counter(), 0
+            if not validated and (due(config.checkpoint.every_steps) or step == total):
+                checkpoint()
+            if stop.requested():
+                interrupted = True
+                break
+    except KeyboardInterrupt:
+        interrupted = True
+    except Exception:
+        # E.g. a data error: the state of the last step is still whole, keep it. (Not with several
+        # processes: the others would wait for this one in the save's barrier.)
+        failed = jax.process_count() == 1
+        raise
+    finally:
+        if iterator is not None:
+            iterator.close()
+        stop.restore()
+        if interrupted or failed:
+            # Checkpoint first: writing to a broken terminal (the bar) must not cost the state.
+            step = int(jax.device_get(state.step))
+            data_step = step
+            try:
+                checkpoint()
+            except Exception as e:  # noqa: BLE001 - report, and let the original error surface
+                print(f"could not save a checkpoint at step {step}: {e}", file=sys.stderr)
+            log.write({"event": "interrupted" if interrupted else "failed", "step": step, "signal": stop.signum})
+        manager.wait_until_finished()
+        best = manager.best_step()
+        manager.close()
+        training.empty_trash(workdir / "checkpoints")
+        try:
+            bar.close()
+        except OSError:
+            pass
+    if not interrupted:
+        log.write({"event": "end", "step": step})
+    log.close()
+    return {
+        "step": step,
+        "skipped": int(jax.device_get(state.skipped)),
+        "interrupted": interrupted,
+        "signal": stop.signum,
+        "resumed_from": resumed_from,
+        "train": last_train,
+        "val": last_val,
+        "first_val": first_val,
+        "best_step": best,
+        "first_step_s": first_step_s,
+        "step_s": float(np.mean(later_times)) if later_times else None,
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# Command line
+# ---------------------------------------------------------------------------------------------
+
+
+def main(argv=None) -> int:
+    """CLI; see the module docstring. Exit status 0 when done, 128 + signal when interrupted."""
+    parser = argparse.ArgumentParser(description="Train DS-PMNet (resumes from WORKDIR's latest checkpoint).")
+    parser.add_argument("--config", required=True, help="a config file with get_config(), e.g. configs/dtu.py")
+    parser.add_argument("--workdir", required=True, help="checkpoints, logs, pictures and config.json go here")
+    parser.add_argument("overrides", nargs="*", help="dotted.path=value config overrides")
+    parser.add_argument("--coordinator_address", default=None, help="HOST:PORT of process 0 (multi-host)")
+    parser.add_argument("--num_processes", type=int, default=None)
+    parser.add_argument("--process_id", type=int, default=None)
+    parser.add_argument("--distributed_auto", action="store_true",
+                        help="jax.distributed.initialize() with cluster auto-detection (SLURM, TPU pods, ...)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+    try:
+        training.initialize_distributed(args.coordinator_address, args.num_processes, args.process_id,
+                                        auto=args.distributed_auto)
+        overrides = list(args.overrides) + (["train.progress=False"] if args.no_progress else [])
+        cfg = config_lib.load_config(args.config, overrides)
+    except ValueError as e:
+        parser.error(str(e))
+    if not isinstance(cfg, ExperimentConfig):
+        parser.error(f"{args.config}: get_config() must return an ExperimentConfig, got {type(cfg).__name__}")
+    try:
+        summary = train_and_evaluate(cfg, args.workdir)
+    except ValueError as e:  # bad data or config: the message names the file; no traceback needed
+        parser.exit(2, f"{parser.prog}: error: {e}\n")
+    if jax.process_index() == 0:
+        short = {k: summary[k] for k in ("step", "skipped", "interrupted", "resumed_from", "best_step",
+                                          "first_step_s", "step_s")}
+        print(json.dumps(short), file=sys.stderr)
+    if summary["interrupted"]:
+        return 128 + (summary.get("signal") or signal.SIGINT)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
