@@ -2,15 +2,19 @@
 
 8 training scenes + 2 validation scenes of 5 views at 128 x 160 are generated into
 ``WORKDIR/data`` on the first launch; every view is a reference, with its 2 best sources
-(3 views): 40 training samples, 20 steps per epoch at batch 2. The optimisation is the DTU
-recipe's: Adam at 1e-3 (matcher 1e-5), x0.2 at epochs 5, 9 and 13 of 16, so 320 steps.
-Validation, pictures and a checkpoint every 40 steps (2 epochs).
+(3 views): 40 training samples, 20 steps per epoch at batch 2, 12 epochs: 240 steps.
+Validation (of the initial parameters too), pictures and a checkpoint every 40 steps.
+
+**[CPU recipe, not the paper's]** Adam at 1e-3 for every parameter, the matcher included, x0.2
+at epochs 8 and 11. The DTU recipe (configs/dtu.py: matcher at 1e-5, x0.2 at epochs 5, 9, 13)
+assumes ~100k steps; squeezed into a few hundred it freezes the matcher: two such runs of 320
+steps moved the held-out MAE by only 9 % (full) and 3 % (fixed + uniform), and the pixels within
+1 % of depth went down.
 
 Budget: on the 2-core development CPU a step (128 x 160, 3 views, batch 2, the full model)
-took 3.4 s with the machine nearly free (6.6 s while other jobs shared it), and the first step
-(compilation) ~45 s: about 20 minutes for the 320 steps with validation. For a shorter run use
-fewer scenes (``data.synthetic.num_train_scenes``) or a hard step budget (``train.num_steps``;
-the decays stay at their epochs).
+takes about 3.3 s with the machine otherwise idle, and the first step (compilation) ~40 s.
+For a shorter run use fewer scenes (``data.synthetic.num_train_scenes``) or a hard step budget
+(``train.num_steps``; the decays stay at their epochs).
 
     python train.py --config configs/synthetic_cpu.py --workdir runs/synthetic_cpu
     python train.py --config configs/synthetic_cpu.py --workdir /tmp/x train.num_steps=20   # smoke run
@@ -30,10 +34,10 @@ def get_config() -> ExperimentConfig:
             synthetic=SyntheticConfig(num_train_scenes=8, num_val_scenes=2, seed=0, height=128, width=160,
                                       num_views=5),
         ),
-        optim=OptimConfig(batch_size=2, learning_rate=1e-3, matcher_learning_rate=1e-5, epochs=16,
-                          decay_epochs=(5, 9, 13), decay_factor=0.2),
+        optim=OptimConfig(batch_size=2, learning_rate=1e-3, matcher_learning_rate=1e-3, epochs=12,
+                          decay_epochs=(8, 11), decay_factor=0.2),
         checkpoint=CheckpointConfig(every_steps=40, keep=3, keep_best=True, best_metric="val/mae"),
         val=ValConfig(every_steps=40, picture_every_steps=40, rel_thresholds=(0.01, 0.02, 0.05)),
-        train=TrainConfig(num_steps=0, log_every_steps=10),  # 0: the 16 epochs decide
+        train=TrainConfig(num_steps=0, log_every_steps=10),  # 0: the 12 epochs decide
         seed=0,
     )

@@ -117,6 +117,9 @@ def test_synthetic_cpu_is_small():
     syn = cfg.data.synthetic
     assert cfg.data.kind == "synthetic" and 3 <= cfg.data.num_views <= 5 <= syn.num_views
     assert syn.height * syn.width <= 128 * 160 and syn.height % 8 == syn.width % 8 == 0
-    # 8 scenes x 5 references / batch 2 = 20 steps per epoch, 16 epochs: the whole schedule in 320 steps.
+    # 8 scenes x 5 references / batch 2 = 20 steps per epoch, 12 epochs: the whole schedule in 240 steps.
     samples = syn.num_train_scenes * syn.num_views
-    assert cfg.train.num_steps == 0 and cfg.optim.epochs * (samples // cfg.optim.batch_size) == 320
+    assert cfg.train.num_steps == 0 and cfg.optim.epochs * (samples // cfg.optim.batch_size) == 240
+    # The CPU recipe: one rate for every parameter (the paper's matcher rate would freeze it here).
+    assert cfg.optim.matcher_learning_rate == cfg.optim.learning_rate == 1e-3
+    assert cfg.optim.decay_epochs == (8, 11) and cfg.optim.decay_factor == 0.2

@@ -381,6 +381,7 @@ NUM_STEPS = 30  # 6 samples, batch 2: 3 steps per epoch, so the 0.2 decays at ep
 
 def _run_overrides(root) -> list[str]:
     return TINY_MODEL + BASELINE_SAMPLERS + SMOOTH_ADAM + [
+        "optim.decay_epochs=(5, 9, 13)", "optim.matcher_learning_rate=1e-5",  # the DTU recipe's schedule
         f"data.root={root / 'data'}", "data.num_views=3", "data.num_workers=1",
         "data.synthetic.num_train_scenes=2", "data.synthetic.num_val_scenes=1", "data.synthetic.num_views=3",
         f"data.synthetic.height={H}", f"data.synthetic.width={W}",

@@ -23,8 +23,8 @@ import jax
 import jax.numpy as jnp
 
 from ds_pmnet_jax import geometry, samplers
-from ds_pmnet_jax.modules.features import FeaturePyramid
-from ds_pmnet_jax.modules.matcher import ProbabilisticMatcher
+from ds_pmnet_jax.modules.features import FeaturePyramid, features_per_view
+from ds_pmnet_jax.modules.matcher import ProbabilisticMatcher, matcher_by_row_tiles
 from ds_pmnet_jax.modules.plane_indicator import PlaneIndicator, base_pattern, fixed_flow, upsample_flow
 
 NUM_LEVELS = 4
@@ -55,6 +55,10 @@ class DSPMNetConfig:
       confidence_radius: the confidence is the probability mass within this many hypotheses of
         the expected index at the finest scale.
       min_z: warp validity threshold on the source depth.
+      eval_tile_size: inference only (``train=False``): a scale whose hypothesis volume
+        ``D_l H_l W_l`` exceeds this runs its matcher on ``ceil(D_l H_l W_l / eval_tile_size)``
+        row windows, one at a time (``modules.matcher.matcher_by_row_tiles``: the same
+        function, less peak memory); 0 never tiles.
     """
 
     feature_channels: tuple = (64, 32, 16, 8)
@@ -80,6 +84,7 @@ class DSPMNetConfig:
     uniform_kappa: float = 2.0
     confidence_radius: int = 2
     min_z: float = 1e-3
+    eval_tile_size: int = 4_000_000
 
     def __post_init__(self):
         for name in ("feature_channels", "m1", "m2", "eps", "groups"):
@@ -145,8 +150,12 @@ class DSPMNet(nn.Module):
         batch, views, height, width, _ = images.shape
         if views < 2:
             raise ValueError(f"DS-PMNet needs a reference and at least one source view, got V = {views}")
-        feats = FeaturePyramid(cfg.feature_channels, name="features")(images.reshape((batch * views,) + images.shape[2:]), train)
-        feats = [f.reshape((batch, views) + f.shape[1:]) for f in feats]
+        if train or self.is_initializing():
+            feats = FeaturePyramid(cfg.feature_channels, name="features")(
+                images.reshape((batch * views,) + images.shape[2:]), train)
+            feats = [f.reshape((batch, views) + f.shape[1:]) for f in feats]
+        else:  # the same function, one view at a time: a fraction of the peak memory
+            feats = list(features_per_view(cfg.feature_channels, images, name="features"))
         sizes = [(f.shape[2], f.shape[3]) for f in feats]
 
         # Stage II's fields for every level.
@@ -181,10 +190,16 @@ class DSPMNet(nn.Module):
                     parts.append(samplers.flow_gather(mu_up, flows[level - 1][:, :m1]))
                 hyps = jnp.sort(jnp.concatenate(parts, axis=1), axis=1)
             K_l = geometry.intrinsics_at_level(K, level, NUM_LEVELS, xnp=jnp)
-            res = ProbabilisticMatcher(
-                cfg.groups[level - 1], cfg.uncertainty_channels, cfg.regulariser_channels, cfg.sigma1,
-                cfg.visibility_radius, cfg.visibility_squared, cfg.min_z, name=f"matcher{level}",
-            )(feats[level - 1][:, 0], feats[level - 1][:, 1:], hyps, depth_range, K_l, E, train)
+            matcher_kwargs = dict(groups=cfg.groups[level - 1], uncertainty_channels=cfg.uncertainty_channels,
+                                  regulariser_channels=cfg.regulariser_channels, sigma1=cfg.sigma1,
+                                  radius=cfg.visibility_radius, squared=cfg.visibility_squared, min_z=cfg.min_z)
+            matcher_in = (feats[level - 1][:, 0], feats[level - 1][:, 1:], hyps, depth_range, K_l, E)
+            volume = hyps.shape[1] * h * w
+            tiles = -(-volume // cfg.eval_tile_size) if cfg.eval_tile_size > 0 else 1
+            if tiles > 1 and not train and not self.is_initializing():
+                res = matcher_by_row_tiles(matcher_kwargs, tiles, *matcher_in, name=f"matcher{level}")
+            else:
+                res = ProbabilisticMatcher(**matcher_kwargs, name=f"matcher{level}")(*matcher_in, train)
             mu, e_sigma2, prob = res["t"], res["e_sigma2"], res["prob"]
             out["depths"].append(geometry.t_to_depth(mu, dmin, dmax, xnp=jnp))
             out["t"].append(mu)

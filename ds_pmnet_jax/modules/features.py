@@ -54,3 +54,24 @@ class FeaturePyramid(nn.Module):
             intra = samplers.upsample_bilinear(intra) + conv(64, 1, name=f"inner{level - 1}")(lateral)
             outs.append(conv(self.channels[level - 1], 1, use_bias=False, name=f"output{level}")(intra))
         return tuple(outs)
+
+
+class _FeatureScanBody(FeaturePyramid):
+    """A scan body ``(carry, images [N, H, W, 3]) -> (carry, pyramid)`` with FeaturePyramid's
+    exact variables (eval mode: BatchNorm uses its running statistics)."""
+
+    def __call__(self, carry, x):
+        return carry, FeaturePyramid.__call__(self, x, False)
+
+
+def features_per_view(channels: Sequence[int], images: jax.Array, name: str = "features") -> tuple[jax.Array, ...]:
+    """FeaturePyramid over ``images [B, V, H, W, 3]`` one view at a time (inference only).
+
+    The same function as the pyramid on all ``B * V`` images at once in eval mode, with the
+    same variables, but the full-resolution 64-channel top-down activations exist for one view
+    at a time. Returns the levels as ``[B, V, H_l, W_l, C_l]``.
+    """
+    scan = nn.scan(_FeatureScanBody, variable_broadcast=("params", "batch_stats"), split_rngs={"params": False},
+                   in_axes=1, out_axes=1)
+    _, feats = scan(channels, name=name)(None, images)
+    return feats

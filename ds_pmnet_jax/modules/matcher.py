@@ -139,3 +139,64 @@ class ProbabilisticMatcher(nn.Module):
             "visibility": jnp.swapaxes(u, 0, 1),
             "e_sigma2": e_sigma2,
         }
+
+
+# Rows of context a tile needs for exact outputs: the uncertainty head's 3x3 conv (1) feeds the
+# visibility that weights the cost, then the regulariser's three 3x3x3 convs (3).
+ROW_TILE_HALO = 4
+# The row axis of each matcher output (without the tile axis).
+_ROW_AXIS = {"t": 1, "prob": 2, "alpha": 2, "sigma2": 2, "visibility": 2, "e_sigma2": 1}
+
+
+class _MatcherRowTile(ProbabilisticMatcher):
+    """A scan body over row windows with ProbabilisticMatcher's exact variables (eval mode)."""
+
+    def __call__(self, carry, xs, src_features, depth_range, E):
+        ref_features, t, K = xs
+        return carry, ProbabilisticMatcher.__call__(self, ref_features, src_features, t, depth_range, K, E, False)
+
+
+def row_tiles(height: int, tiles: int, halo: int = ROW_TILE_HALO) -> list[tuple[int, int, int]]:
+    """Static row tiling ``[(window_start, out_start, out_stop), ...]`` of ``height`` rows.
+
+    Every window has ``min(height, T + 2 halo)`` rows (``T = ceil(height / tiles)``) and lies
+    inside the image; output rows ``[out_start, out_stop)`` are at least ``halo`` rows from any
+    window edge that is not an image edge, and together they cover every row once.
+    """
+    tiles = max(1, min(int(tiles), height))
+    rows = -(-height // tiles)
+    win = min(height, rows + 2 * halo)
+    out, done = [], 0
+    for i in range(tiles):
+        o = min(i * rows, height - rows)
+        s = min(max(o - halo, 0), height - win)
+        out.append((s, done, o + rows))
+        done = o + rows
+    return [(s, a, b) for s, a, b in out if b > a]
+
+
+def matcher_by_row_tiles(matcher_kwargs: dict, tiles: int, ref_features, src_features, t, depth_range, K, E, *,
+                         name: str, halo: int = ROW_TILE_HALO) -> dict:
+    """ProbabilisticMatcher (eval mode) on row windows of the reference, one window at a time.
+
+    The same function and variables as ``ProbabilisticMatcher(**matcher_kwargs, name=name)``
+    with ``train=False``: each window carries ``halo`` (``ROW_TILE_HALO``) rows of context and the
+    reference principal point is shifted to the window, so the kept rows are exact; peak memory
+    falls with the window size. Shapes as for :class:`ProbabilisticMatcher`.
+    """
+    height = t.shape[2]
+    plan = row_tiles(height, tiles, halo)
+    win = min(height, -(-height // max(1, min(tiles, height))) + 2 * halo)
+    starts = [s for s, _, _ in plan]
+    ref_w = jnp.stack([jax.lax.slice_in_dim(ref_features, s, s + win, axis=1) for s in starts])
+    t_w = jnp.stack([jax.lax.slice_in_dim(t, s, s + win, axis=2) for s in starts])
+    # Pixel row y of a window is row y + s of the image: shift the reference's c_y by -s.
+    K_w = jnp.stack([K.at[:, 0, 1, 2].add(-float(s)) for s in starts])
+    scan = nn.scan(_MatcherRowTile, variable_broadcast=("params", "batch_stats"), split_rngs={"params": False},
+                   in_axes=(0, nn.broadcast, nn.broadcast, nn.broadcast), out_axes=0)
+    _, res = scan(**matcher_kwargs, name=name)(None, (ref_w, t_w, K_w), src_features, depth_range, E)
+    out = {}
+    for key, axis in _ROW_AXIS.items():
+        parts = [jax.lax.slice_in_dim(res[key][i], a - s, b - s, axis=axis) for i, (s, a, b) in enumerate(plan)]
+        out[key] = jnp.concatenate(parts, axis=axis)
+    return out

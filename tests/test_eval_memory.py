@@ -1,0 +1,113 @@
+"""The inference-only memory savings are the same function: the feature pyramid one view at a
+time and the matcher on row windows, against the batched / untiled modules with the same
+variables; the row plan against a brute-force check of its promises."""
+
+import dataclasses
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ds_pmnet_jax.models.ds_pmnet import DSPMNet, DSPMNetConfig
+from ds_pmnet_jax.modules.features import FeaturePyramid, features_per_view
+from ds_pmnet_jax.modules.matcher import ROW_TILE_HALO, ProbabilisticMatcher, matcher_by_row_tiles, row_tiles
+from test_ds_pmnet import _batch
+
+
+def _perturb(variables, scale=0.05, seed=3):
+    """Random weights and BatchNorm statistics away from their (symmetric) initial values."""
+    leaves, tree = jax.tree_util.tree_flatten(variables)
+    keys = jax.random.split(jax.random.key(seed), len(leaves))
+    return jax.tree_util.tree_unflatten(tree, [x + scale * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys)])
+
+
+@pytest.mark.parametrize("halo", [0, 1, 4])
+def test_row_plan_covers_every_row_once_inside_the_image(halo):
+    for height in range(1, 70):
+        for tiles in range(1, 9):
+            plan = row_tiles(height, tiles, halo)
+            win = min(height, -(-height // min(tiles, height)) + 2 * halo)
+            covered = np.zeros(height, int)
+            for start, a, b in plan:
+                assert 0 <= start and start + win <= height
+                assert start <= a < b <= start + win
+                # Kept rows are `halo` rows from a window edge unless that edge is the image's.
+                assert a - start >= halo or start == 0
+                assert start + win - b >= halo or start + win == height
+                covered[a:b] += 1
+            assert (covered == 1).all(), (height, tiles, plan)
+
+
+def _matcher_inputs(seed=0, batch=2, height=26, width=20, views=3, hyps=8, channels=8):
+    rng = np.random.default_rng(seed)
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    ref = f32(rng.normal(size=(batch, height, width, channels)))
+    src = f32(rng.normal(size=(batch, views - 1, height, width, channels)))
+    t = f32(np.sort(rng.uniform(size=(batch, hyps, height, width)), axis=1))
+    K = np.tile(np.array([[18.0, 0, (width - 1) / 2], [0, 18.0, (height - 1) / 2], [0, 0, 1]], np.float32),
+                (batch, views, 1, 1))
+    E = np.tile(np.eye(4, dtype=np.float32), (batch, views, 1, 1))
+    E[:, :, 0, 3] = np.linspace(-0.3, 0.3, views)
+    E[:, :, 1, 3] = np.linspace(0.1, -0.1, views)  # a vertical baseline too: rows matter
+    return ref, src, t, f32([[2.0, 6.0]] * batch), f32(K), f32(E)
+
+
+def test_tiled_matcher_is_the_matcher():
+    kwargs = dict(groups=4, uncertainty_channels=(8, 4), regulariser_channels=4)
+    inputs = _matcher_inputs()
+    variables = _perturb(ProbabilisticMatcher(**kwargs).init(jax.random.key(0), *inputs))
+    whole = ProbabilisticMatcher(**kwargs).apply(variables, *inputs)
+
+    class Tiled(nn.Module):  # the matcher's variables under "tiles"
+        tiles: int = 3
+        halo: int = ROW_TILE_HALO
+
+        @nn.compact
+        def __call__(self, *a):
+            return matcher_by_row_tiles(kwargs, self.tiles, *a, name="tiles", halo=self.halo)
+
+    wrapped = {"params": {"tiles": variables["params"]}, "batch_stats": {"tiles": variables["batch_stats"]}}
+    for tiles in (2, 3, 5):
+        got = Tiled(tiles=tiles).apply(wrapped, *inputs)
+        for key, want in whole.items():
+            np.testing.assert_allclose(got[key], want, atol=1e-6, err_msg=f"{key}, {tiles} tiles")  # seen: 2.4e-7
+    # With less context the rows next to a cut change (seen: 3e-5 with one row less, 0.03 with
+    # none): the halo is what makes it exact.
+    for halo, at_least in ((ROW_TILE_HALO - 1, 1e-5), (0, 1e-3)):
+        short = Tiled(tiles=3, halo=halo).apply(wrapped, *inputs)
+        assert float(jnp.max(jnp.abs(short["prob"] - whole["prob"]))) > at_least, halo
+
+
+def test_features_per_view_is_the_batched_pyramid():
+    images = jnp.asarray(np.random.default_rng(1).uniform(size=(2, 3, 32, 40, 3)), jnp.float32)
+    pyramid = FeaturePyramid()
+    variables = _perturb(pyramid.init(jax.random.key(0), images[0]))
+    batched = pyramid.apply(variables, images.reshape((6, 32, 40, 3)))
+
+    class PerView(nn.Module):
+        @nn.compact
+        def __call__(self, x):
+            return features_per_view(pyramid.channels, x, name="pyramid")
+
+    got = PerView().apply({k: {"pyramid": v} for k, v in variables.items()}, images)
+    for level, (a, b) in enumerate(zip(got, batched), start=1):
+        assert a.shape == (2, 3) + b.shape[1:]
+        np.testing.assert_allclose(a.reshape(b.shape), b, atol=1e-5, err_msg=f"level {level}")
+
+
+@pytest.mark.slow
+def test_model_with_row_windows_equals_the_untiled_forward():
+    b = _batch(64, 80, 3)
+    plain_cfg = DSPMNetConfig(eval_tile_size=0)
+    args = (b["images"], b["K"], b["E"], b["depth_range"])
+    variables = _perturb(jax.jit(lambda k: DSPMNet(plain_cfg).init({"params": k}, *args, key=jax.random.key(1)))(
+        jax.random.key(0)))
+    plain = jax.jit(lambda v: DSPMNet(plain_cfg).apply(v, *args, key=jax.random.key(2)))
+    # 64 x 80 with 16 hypotheses at scale 4 and 16 at scale 3: 6 and 2 row windows.
+    tiled_cfg = dataclasses.replace(plain_cfg, eval_tile_size=15_000)
+    saved = jax.jit(lambda v: DSPMNet(tiled_cfg).apply(v, *args, key=jax.random.key(2)))
+    want, got = plain(variables), saved(variables)
+    for key in ("depth", "confidence", "uncertainty", "mixture_confidence"):
+        np.testing.assert_allclose(got[key], want[key], atol=1e-4, err_msg=key)
