@@ -67,8 +67,9 @@ class Conv3d(nn.Module):
     With stride and dilation 1 along D and "same" depth padding (``kD // 2``, odd ``kD``), the
     depth taps are folded into the channels and the work is one 2D convolution over
     ``[B * D, H, W, kD * C_in]``. It is exactly the same function, and on XLA:CPU it is 5-8x
-    faster than a native 3D convolution, forward and backward. Other settings use
-    ``lax.conv_general_dilated`` in 3D.
+    faster than a native 3D convolution, forward and backward. With ``plane_sum=True`` (for
+    inference), a "same" convolution to one channel (stride and dilation 1) is
+    :func:`single_output_conv3d`. Other settings use ``lax.conv_general_dilated`` in 3D.
     """
 
     features: int
@@ -79,6 +80,7 @@ class Conv3d(nn.Module):
     use_bias: bool = True
     kernel_init: object = None
     bias_init: object = nn.initializers.zeros
+    plane_sum: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -89,16 +91,13 @@ class Conv3d(nn.Module):
         pad_d = self.padding[0]
         foldable = (self.strides[0] == 1 and self.kernel_dilation[0] == 1 and kd % 2 == 1
                     and pad_d == (kd // 2, kd // 2))
-        if foldable:
-            b, depth, h, w, _ = x.shape
-            xp = jnp.pad(x, ((0, 0), pad_d, (0, 0), (0, 0), (0, 0))) if kd > 1 else x
-            stacked = jnp.concatenate([xp[:, i:i + depth] for i in range(kd)], axis=-1) if kd > 1 else x
-            stacked = stacked.reshape((b * depth, h, w, kd * cin))
-            k2 = jnp.transpose(kernel, (1, 2, 0, 3, 4)).reshape(kh, kw, kd * cin, self.features)
-            y = jax.lax.conv_general_dilated(
-                stacked, k2.astype(x.dtype), self.strides[1:], list(self.padding[1:]),
-                rhs_dilation=self.kernel_dilation[1:], dimension_numbers=("NHWC", "HWIO", "NHWC"))
-            y = y.reshape((b, depth) + y.shape[1:])
+        same = all(p == (k // 2, k // 2) and k % 2 == 1 for p, k in zip(self.padding, self.kernel_size))
+        if (self.plane_sum and self.features == 1 and same and self.strides == (1, 1, 1)
+                and self.kernel_dilation == (1, 1, 1)):
+            y = single_output_conv3d(x, kernel.astype(x.dtype))
+        elif foldable:
+            y = _depth_folded_conv3d(x, kernel.astype(x.dtype), self.strides[1:], tuple(self.padding[1:]),
+                                     self.kernel_dilation[1:])
         else:
             y = jax.lax.conv_general_dilated(
                 x, kernel.astype(x.dtype), self.strides, list(self.padding), rhs_dilation=self.kernel_dilation,
@@ -106,6 +105,40 @@ class Conv3d(nn.Module):
         if self.use_bias:
             y = y + self.param("bias", self.bias_init, (self.features,)).astype(y.dtype)
         return y
+
+
+def _depth_folded_conv3d(x: jax.Array, kernel: jax.Array, strides_hw, padding_hw, dilation_hw) -> jax.Array:
+    """Conv3d with stride 1, dilation 1 and "same" padding along D, as one 2D convolution over
+    ``[B * D, H, W, kD * C_in]``."""
+    kd, kh, kw, cin, cout = kernel.shape
+    b, depth, h, w, _ = x.shape
+    xp = jnp.pad(x, ((0, 0), (kd // 2, kd // 2), (0, 0), (0, 0), (0, 0))) if kd > 1 else x
+    stacked = jnp.concatenate([xp[:, i:i + depth] for i in range(kd)], axis=-1) if kd > 1 else x
+    k2 = jnp.transpose(kernel, (1, 2, 0, 3, 4)).reshape(kh, kw, kd * cin, cout)
+    y = jax.lax.conv_general_dilated(stacked.reshape((b * depth, h, w, kd * cin)), k2, strides_hw, list(padding_hw),
+                                     rhs_dilation=dilation_hw, dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    return y.reshape((b, depth) + y.shape[1:])
+
+
+def single_output_conv3d(x: jax.Array, kernel: jax.Array) -> jax.Array:
+    """A "same", stride-1 Conv3d to one channel as a sum of shifted, scaled channel planes.
+
+    ``x [B, D, H, W, C]``, ``kernel [kD, kH, kW, C, 1]`` (odd sizes) -> ``[B, D, H, W, 1]``, no
+    bias. XLA:CPU fuses the ``kD kH kW C`` terms into one loop, 2.4x faster than the folded
+    convolution at 16 x 600 x 800 x 8, where a GEMM with one output column is memory-bound. For
+    inference: differentiating it is slower than differentiating the convolution, and the
+    gradient takes seconds to compile.
+    """
+    kd, kh, kw, cin, _ = kernel.shape
+    depth, h, w = x.shape[1:4]
+    xc = jnp.pad(jnp.moveaxis(x, -1, 1), ((0, 0), (0, 0), (kd // 2, kd // 2), (kh // 2, kh // 2), (kw // 2, kw // 2)))
+    y = 0.0
+    for c in range(cin):
+        for a in range(kd):
+            for b in range(kh):
+                for e in range(kw):
+                    y = y + kernel[a, b, e, c, 0] * xc[:, c, a:a + depth, b:b + h, e:e + w]
+    return y[..., None]
 
 
 def conv(
@@ -208,6 +241,73 @@ class Conv3dBnReLU(_ConvBnBase):
 
     def activation(self, x: jax.Array) -> jax.Array:
         return nn.relu(x)
+
+
+class _PlaneBatchNorm(nn.Module):
+    """``nn.BatchNorm`` (PyTorch's defaults, see :func:`batch_norm`) over a list of channel planes.
+
+    The variables and their semantics are Flax's: ``params`` ``scale``, ``bias`` and
+    ``batch_stats`` ``mean``, ``var`` (``[C]``); ``train=True`` normalises with the batch mean
+    and the biased batch variance ``E[x^2] - E[x]^2`` and updates the running statistics with
+    ``momentum`` (not while initialising). Each plane is normalised by its own scalars, which
+    keeps XLA:CPU fusing the planes instead of storing a stacked volume.
+    """
+
+    momentum: float = BN_MOMENTUM
+    epsilon: float = BN_EPSILON
+
+    @nn.compact
+    def __call__(self, planes: list[jax.Array], train: bool = False) -> list[jax.Array]:
+        n = len(planes)
+        scale = self.param("scale", nn.initializers.ones, (n,))
+        bias = self.param("bias", nn.initializers.zeros, (n,))
+        ra_mean = self.variable("batch_stats", "mean", lambda: jnp.zeros((n,), jnp.float32))
+        ra_var = self.variable("batch_stats", "var", lambda: jnp.ones((n,), jnp.float32))
+        if train:
+            mean = jnp.stack([jnp.mean(p) for p in planes])
+            var = jnp.maximum(0.0, jnp.stack([jnp.mean(jnp.square(p)) for p in planes]) - jnp.square(mean))
+            if not self.is_initializing():
+                ra_mean.value = self.momentum * ra_mean.value + (1.0 - self.momentum) * mean
+                ra_var.value = self.momentum * ra_var.value + (1.0 - self.momentum) * var
+        else:
+            mean, var = ra_mean.value, ra_var.value
+        mul = scale * jax.lax.rsqrt(var + self.epsilon)
+        return [(p - mean[i].astype(p.dtype)) * mul[i].astype(p.dtype) + bias[i].astype(p.dtype)
+                for i, p in enumerate(planes)]
+
+
+class _PointwiseKernel(nn.Module):
+    """A 1x1x1 Conv3d's ``kernel [1, 1, 1, C_in, features]`` applied to a list of ``C_in``
+    channel planes, giving ``features`` planes."""
+
+    features: int
+
+    @nn.compact
+    def __call__(self, planes: list[jax.Array]) -> list[jax.Array]:
+        cin = len(planes)
+        kernel = self.param("kernel", torch_kernel_init, (1, 1, 1, cin, self.features))[0, 0, 0]
+        kernel = kernel.astype(planes[0].dtype)
+        return [sum(kernel[i, o] * planes[i] for i in range(cin)) for o in range(self.features)]
+
+
+class PointwiseConv3dBnReLU(nn.Module):
+    """``Conv3d(1x1x1, bias=False) -> BatchNorm3d -> ReLU`` on a channels-first volume:
+    ``[B, C_in, D, H, W] -> [B, features, D, H, W]``.
+
+    The variables are exactly those of ``Conv3dBnReLU(features, 1, padding=0)`` (``conv/kernel
+    [1, 1, 1, C_in, features]``, ``bn/scale``, ``bn/bias``, ``bn/mean``, ``bn/var``), so the two
+    are interchangeable in a checkpoint. The channel mixing and the BatchNorm are written per
+    channel plane; with few channels XLA:CPU fuses both layers of a stack of these, and what
+    follows, into one loop: 4x faster than 1x1x1 convolutions over channels-last volumes.
+    """
+
+    features: int
+
+    @nn.compact
+    def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
+        planes = _PointwiseKernel(self.features, name="conv")([x[:, i] for i in range(x.shape[1])])
+        planes = _PlaneBatchNorm(name="bn")(planes, train)
+        return jnp.stack([nn.relu(p) for p in planes], axis=1)
 
 
 class ConvTranspose2d(nn.Module):

@@ -76,6 +76,10 @@ def test_groupwise_correlation_matches_numpy():
     np.testing.assert_allclose(out, expected, atol=1e-6)
     with pytest.raises(ValueError, match="divide"):
         costs.groupwise_correlation(jnp.asarray(ref), jnp.asarray(warped), 3)
+    first = np.asarray(costs.groupwise_correlation_cf(jnp.asarray(ref), jnp.asarray(warped), 4))
+    np.testing.assert_allclose(first, np.moveaxis(expected, -1, 1), atol=1e-6)
+    with pytest.raises(ValueError, match="divide"):
+        costs.groupwise_correlation_cf(jnp.asarray(ref), jnp.asarray(warped), 3)
 
 
 def test_decode_plane_flow_is_eq3():
@@ -117,6 +121,8 @@ def test_base_pattern_and_config_validation():
         DSPMNetConfig(eps=(2.0, 2.0))
     with pytest.raises(ValueError, match="m1"):
         DSPMNetConfig(m1=(0, 20, 8, 8))
+    with pytest.raises(ValueError, match="matcher_layout"):
+        DSPMNetConfig(matcher_layout="nchw")
     assert DSPMNetConfig().unit(1) == pytest.approx(1 / 48) and DSPMNetConfig().unit(3) == pytest.approx(1 / 192)
 
 

@@ -80,6 +80,28 @@ def test_tiled_matcher_is_the_matcher():
         assert float(jnp.max(jnp.abs(short["prob"] - whole["prob"]))) > at_least, halo
 
 
+def test_matcher_layouts_compute_the_same_function():
+    """Groups first (the inference default) and groups last (training's) agree in eval and train
+    mode, BatchNorm updates included, with one set of variables."""
+    kwargs = dict(groups=4, uncertainty_channels=(8, 4), regulariser_channels=4)
+    inputs = _matcher_inputs(seed=5)
+    variables = _perturb(ProbabilisticMatcher(**kwargs).init(jax.random.key(0), *inputs))
+    with pytest.raises(ValueError, match="layout"):
+        ProbabilisticMatcher(**kwargs, layout="nchw").apply(variables, *inputs)
+    first, last = (ProbabilisticMatcher(**kwargs, layout=name) for name in ("groups_first", "groups_last"))
+    auto = ProbabilisticMatcher(**kwargs).apply(variables, *inputs)
+    got, want = first.apply(variables, *inputs), last.apply(variables, *inputs)
+    for key in want:
+        np.testing.assert_allclose(got[key], want[key], atol=1e-5, err_msg=key)
+        np.testing.assert_array_equal(auto[key], got[key])  # "auto" is groups first for inference
+    got, got_upd = first.apply(variables, *inputs, True, mutable=["batch_stats"])
+    want, want_upd = last.apply(variables, *inputs, True, mutable=["batch_stats"])
+    for key in want:
+        np.testing.assert_allclose(got[key], want[key], atol=1e-5, err_msg=f"train {key}")
+    for a, b in zip(jax.tree_util.tree_leaves(got_upd), jax.tree_util.tree_leaves(want_upd)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
 def test_features_per_view_is_the_batched_pyramid():
     images = jnp.asarray(np.random.default_rng(1).uniform(size=(2, 3, 32, 40, 3)), jnp.float32)
     pyramid = FeaturePyramid()

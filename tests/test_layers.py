@@ -155,6 +155,51 @@ def test_conv3d_bn_relu_matches_torch_loop(kernel, stride, padding):
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
 
 
+def test_pointwise_channels_first_block_is_conv3d_bn_relu():
+    """Same variables, outputs (eval and train) and BatchNorm updates as Conv3dBnReLU(1x1x1)."""
+    rng = np.random.default_rng(11)
+    cin, cout = 4, 6
+    x = rng.normal(1.0, 2.0, size=(2, 5, 6, 7, cin)).astype(np.float32)  # [B, D, H, W, C]
+    ref_module = layers.Conv3dBnReLU(cout, 1, 1, 0)
+    variables = ref_module.init(jax.random.key(0), jnp.asarray(x))
+    cf = layers.PointwiseConv3dBnReLU(cout)
+    cf_vars = cf.init(jax.random.key(0), jnp.asarray(np.moveaxis(x, -1, 1)))
+    assert jax.tree_util.tree_structure(cf_vars) == jax.tree_util.tree_structure(variables)
+    for a, b in zip(jax.tree_util.tree_leaves(cf_vars), jax.tree_util.tree_leaves(variables)):
+        np.testing.assert_array_equal(a, b)  # the same initial values from the same key
+    gamma, beta, mean, var = (a.astype(np.float32) for a in _bn_vars(rng, cout))
+    w = rng.normal(0, 0.5, (cout, cin, 1, 1, 1)).astype(np.float32)
+    variables = {"params": {"conv": {"kernel": w.transpose(2, 3, 4, 1, 0)}, "bn": {"scale": gamma, "bias": beta}},
+                 "batch_stats": {"bn": {"mean": mean, "var": var}}}
+    xc = jnp.asarray(np.moveaxis(x, -1, 1))
+    # Eval mode against the torch-layout loop.
+    got = np.moveaxis(np.asarray(cf.apply(variables, xc)), 1, -1)
+    pre = _ref_conv3d(np.asarray(x, np.float64).transpose(0, 4, 1, 2, 3), w.astype(np.float64), 1, 0)
+    want = np.maximum(_ref_bn(pre, gamma, beta, mean, var), 0).transpose(0, 2, 3, 4, 1)
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
+    # Train mode against the channels-last block: batch statistics and the running updates.
+    got, got_upd = cf.apply(variables, xc, train=True, mutable=["batch_stats"])
+    want, want_upd = ref_module.apply(variables, jnp.asarray(x), train=True, mutable=["batch_stats"])
+    np.testing.assert_allclose(np.moveaxis(np.asarray(got), 1, -1), want, rtol=1e-5, atol=1e-5)
+    for key in ("mean", "var"):
+        np.testing.assert_allclose(got_upd["batch_stats"]["bn"][key], want_upd["batch_stats"]["bn"][key], rtol=1e-5)
+
+
+@pytest.mark.parametrize("kernel", [1, 3])
+def test_single_output_plane_sum_is_the_conv3d(kernel):
+    rng = np.random.default_rng(kernel)
+    x = rng.normal(size=(2, 5, 6, 7, 3)).astype(np.float32)
+    w = rng.normal(0, 0.3, (1, 3, kernel, kernel, kernel)).astype(np.float32)  # torch OIDHW
+    params = {"params": {"kernel": w.transpose(2, 3, 4, 1, 0), "bias": np.float32([0.25])}}
+    pad = ((kernel // 2, kernel // 2),) * 3
+    want = _ref_conv3d(np.asarray(x, np.float64).transpose(0, 4, 1, 2, 3), w.astype(np.float64), 1, kernel // 2)
+    want = want.transpose(0, 2, 3, 4, 1) + 0.25
+    for plane_sum in (False, True):
+        module = layers.Conv3d(1, (kernel,) * 3, padding=pad, plane_sum=plane_sum)
+        got = np.asarray(module.apply(params, jnp.asarray(x)))
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5, err_msg=f"plane_sum={plane_sum}")
+
+
 @pytest.mark.parametrize(
     "kernel,stride,padding,out_pad,dilation",
     [(3, 2, 1, 1, 1), (4, 2, 1, 0, 1), (3, 1, 1, 0, 1), (3, 3, 0, 2, 1), (3, 2, 2, 1, 2)],

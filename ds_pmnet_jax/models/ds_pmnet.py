@@ -24,7 +24,7 @@ import jax.numpy as jnp
 
 from ds_pmnet_jax import geometry, samplers
 from ds_pmnet_jax.modules.features import FeaturePyramid, features_per_view
-from ds_pmnet_jax.modules.matcher import ProbabilisticMatcher, matcher_by_row_tiles
+from ds_pmnet_jax.modules.matcher import LAYOUTS, ProbabilisticMatcher, matcher_by_row_tiles
 from ds_pmnet_jax.modules.plane_indicator import PlaneIndicator, base_pattern, fixed_flow, upsample_flow
 
 NUM_LEVELS = 4
@@ -59,6 +59,10 @@ class DSPMNetConfig:
         ``D_l H_l W_l`` exceeds this runs its matcher on ``ceil(D_l H_l W_l / eval_tile_size)``
         row windows, one at a time (``modules.matcher.matcher_by_row_tiles``: the same
         function, less peak memory); 0 never tiles.
+      matcher_layout: how the matchers lay out their cost volumes, ``"auto"`` (groups first for
+        inference, groups last for training), ``"groups_first"`` or ``"groups_last"``: the same
+        function and variables, a speed and compile-time trade-off
+        (``modules.matcher.resolve_layout``).
     """
 
     feature_channels: tuple = (64, 32, 16, 8)
@@ -84,7 +88,8 @@ class DSPMNetConfig:
     uniform_kappa: float = 2.0
     confidence_radius: int = 2
     min_z: float = 1e-3
-    eval_tile_size: int = 4_000_000
+    eval_tile_size: int = 8_000_000
+    matcher_layout: str = "auto"
 
     def __post_init__(self):
         for name in ("feature_channels", "m1", "m2", "eps", "groups"):
@@ -94,6 +99,8 @@ class DSPMNetConfig:
             raise ValueError(f"DSPMNetConfig.propagation must be 'plane_flow' or 'fixed', got {self.propagation!r}")
         if self.perturbation not in ("laplace", "uniform"):
             raise ValueError(f"DSPMNetConfig.perturbation must be 'laplace' or 'uniform', got {self.perturbation!r}")
+        if self.matcher_layout not in LAYOUTS:
+            raise ValueError(f"DSPMNetConfig.matcher_layout must be one of {LAYOUTS}, got {self.matcher_layout!r}")
         if self.m1[0] != 0:
             raise ValueError("DSPMNetConfig.m1[0] must be 0: level 1 has no previous estimate to propagate")
         if any(m > self.num_neighbors for m in self.m1):
@@ -192,7 +199,8 @@ class DSPMNet(nn.Module):
             K_l = geometry.intrinsics_at_level(K, level, NUM_LEVELS, xnp=jnp)
             matcher_kwargs = dict(groups=cfg.groups[level - 1], uncertainty_channels=cfg.uncertainty_channels,
                                   regulariser_channels=cfg.regulariser_channels, sigma1=cfg.sigma1,
-                                  radius=cfg.visibility_radius, squared=cfg.visibility_squared, min_z=cfg.min_z)
+                                  radius=cfg.visibility_radius, squared=cfg.visibility_squared, min_z=cfg.min_z,
+                                  layout=cfg.matcher_layout)
             matcher_in = (feats[level - 1][:, 0], feats[level - 1][:, 1:], hyps, depth_range, K_l, E)
             volume = hyps.shape[1] * h * w
             tiles = -(-volume // cfg.eval_tile_size) if cfg.eval_tile_size > 0 else 1

@@ -15,24 +15,52 @@ import jax
 import jax.numpy as jnp
 
 from ds_pmnet_jax import costs, geometry, samplers
-from ds_pmnet_jax.layers import Conv3dBnReLU, conv
+from ds_pmnet_jax.layers import Conv3d, Conv3dBnReLU, PointwiseConv3dBnReLU, conv
+
+
+LAYOUTS = ("auto", "groups_first", "groups_last")
+
+
+def resolve_layout(layout: str, train: bool) -> str:
+    """The cost-volume layout a matcher uses: ``"auto"`` is ``"groups_first"`` for inference and
+    ``"groups_last"`` for training.
+
+    Both compute the same function with the same variables. Groups first (``[B, G, D, H, W]``)
+    lets XLA:CPU fuse the warp, the correlation and the uncertainty branch into a few loops:
+    the level-4 matcher at 800x600 runs 2.6x faster. Its gradient, though, compiles for much
+    longer (a training step at 128x160: 91 s against 27 s) without running faster, so training
+    keeps groups last (``[B, D, H, W, G]``) and convolutions.
+    """
+    if layout not in LAYOUTS:
+        raise ValueError(f"matcher layout must be one of {LAYOUTS}, got {layout!r}")
+    if layout == "auto":
+        return "groups_last" if train else "groups_first"
+    return layout
 
 
 class UncertaintyBranch(nn.Module):
-    """``S_i [B, D, H, W, G]`` -> ``alpha [B, H, W, 2]`` (softmax), ``sigma2 [B, H, W]`` (z units).
+    """``S_i`` -> ``alpha [B, H, W, 2]`` (softmax), ``sigma2 [B, H, W]`` (z units).
 
     1x1x1 Conv3d ``G -> c0 -> c1`` (BN, ReLU), max and mean over D, concatenated, then a 3x3
     Conv2d to 3 channels: ``alpha = softmax(a1, a2)``, ``sigma2 = sigma1 + softplus(s)`` > sigma1.
+    ``S_i`` is ``[B, G, D, H, W]`` with ``layout="groups_first"`` (the 1x1x1 layers are then
+    :class:`PointwiseConv3dBnReLU`, with the variables of ``Conv3dBnReLU``), else ``[B, D, H, W, G]``.
     """
 
     channels: tuple[int, int] = (16, 8)
     sigma1: float = 1.0
+    layout: str = "groups_last"
 
     @nn.compact
     def __call__(self, cost: jax.Array, train: bool = False):
-        x = Conv3dBnReLU(self.channels[0], 1, 1, 0, name="embed0")(cost, train)
-        x = Conv3dBnReLU(self.channels[1], 1, 1, 0, name="embed1")(x, train)
-        embedding = jnp.concatenate([jnp.max(x, axis=1), jnp.mean(x, axis=1)], axis=-1)
+        if self.layout == "groups_first":
+            x = PointwiseConv3dBnReLU(self.channels[0], name="embed0")(cost, train)
+            x = PointwiseConv3dBnReLU(self.channels[1], name="embed1")(x, train)
+            embedding = jnp.moveaxis(jnp.concatenate([jnp.max(x, axis=2), jnp.mean(x, axis=2)], axis=1), 1, -1)
+        else:
+            x = Conv3dBnReLU(self.channels[0], 1, 1, 0, name="embed0")(cost, train)
+            x = Conv3dBnReLU(self.channels[1], 1, 1, 0, name="embed1")(x, train)
+            embedding = jnp.concatenate([jnp.max(x, axis=1), jnp.mean(x, axis=1)], axis=-1)
         out = conv(3, 3, name="head")(embedding)
         alpha = jax.nn.softmax(out[..., :2], axis=-1)
         sigma2 = self.sigma1 + jax.nn.softplus(out[..., 2])
@@ -42,9 +70,10 @@ class UncertaintyBranch(nn.Module):
 class SourceViewStep(nn.Module):
     """One source view's contribution, written as a scan body over the source views.
 
-    ``carry = (sum u S [B, D, H, W, G], sum u [B, H, W], sum u sigma2 [B, H, W])``;
-    ``xs = (src_features [B, H, W, C], K_src [B, 3, 3], E_src [B, 4, 4])``. Returns the new
-    carry and ``(alpha [B, H, W, 2], sigma2 [B, H, W], u [B, H, W])``.
+    ``carry = (sum u S, sum u [B, H, W], sum u sigma2 [B, H, W])``, ``sum u S`` in the cost
+    ``layout`` (``[B, G, D, H, W]`` or ``[B, D, H, W, G]``); ``xs = (src_features [B, H, W, C],
+    K_src [B, 3, 3], E_src [B, 4, 4])``. Returns the new carry and ``(alpha [B, H, W, 2],
+    sigma2 [B, H, W], u [B, H, W])``.
     """
 
     groups: int
@@ -54,31 +83,42 @@ class SourceViewStep(nn.Module):
     squared: bool = True
     min_z: float = 1e-3
     train: bool = False
+    layout: str = "groups_last"
 
     @nn.compact
     def __call__(self, carry, xs, ref_features, depth, K_ref, E_ref):
         src_features, K_src, E_src = xs
         warped, _ = geometry.warp_features(src_features, depth, K_ref, E_ref, K_src, E_src, min_z=self.min_z, xnp=jnp)
-        cost = costs.groupwise_correlation(ref_features, warped, self.groups)
-        alpha, sigma2 = UncertaintyBranch(self.uncertainty_channels, self.sigma1, name="uncertainty")(cost, self.train)
+        if self.layout == "groups_first":
+            # Stored once: otherwise XLA fuses the gather-based correlation into each channel sum
+            # of the uncertainty branch and recomputes it there (2.5x slower at 800x600).
+            cost = jax.lax.optimization_barrier(costs.groupwise_correlation_cf(ref_features, warped, self.groups))
+            weight = lambda u: u[:, None, None]  # noqa: E731
+        else:
+            cost = costs.groupwise_correlation(ref_features, warped, self.groups)
+            weight = lambda u: u[:, None, :, :, None]  # noqa: E731
+        alpha, sigma2 = UncertaintyBranch(self.uncertainty_channels, self.sigma1, self.layout,
+                                          name="uncertainty")(cost, self.train)
         sigma = jnp.stack([jnp.full_like(sigma2, self.sigma1), sigma2], axis=-1)
         u = samplers.visibility(alpha, sigma, self.radius, squared=self.squared)
         sum_cost, sum_u, sum_sigma = carry
-        carry = (sum_cost + u[:, None, :, :, None] * cost, sum_u + u, sum_sigma + u * sigma2)
+        carry = (sum_cost + weight(u) * cost, sum_u + u, sum_sigma + u * sigma2)
         return carry, (alpha, sigma2, u)
 
 
 class Regulariser(nn.Module):
     """3D CNN over the unified cost: Conv3d 3x3x3 ``G -> c`` (BN, ReLU), ``c -> c`` (BN, ReLU),
-    ``c -> 1``. ``[B, D, H, W, G] -> [B, D, H, W]`` logits."""
+    ``c -> 1``. ``[B, D, H, W, G] -> [B, D, H, W]`` logits. ``plane_sum`` computes the last
+    layer as :func:`layers.single_output_conv3d` (the same function, faster for inference)."""
 
     channels: int = 8
+    plane_sum: bool = False
 
     @nn.compact
     def __call__(self, cost: jax.Array, train: bool = False) -> jax.Array:
         x = Conv3dBnReLU(self.channels, 3, name="conv0")(cost, train)
         x = Conv3dBnReLU(self.channels, 3, name="conv1")(x, train)
-        return conv(1, 3, ndim=3, name="conv2")(x)[..., 0]
+        return Conv3d(1, (3, 3, 3), padding=((1, 1),) * 3, plane_sum=self.plane_sum, name="conv2")(x)[..., 0]
 
 
 class ProbabilisticMatcher(nn.Module):
@@ -91,6 +131,9 @@ class ProbabilisticMatcher(nn.Module):
     Returns a dict: ``t`` ``[B, H, W]`` (the expectation), ``prob`` ``[B, D, H, W]``,
     ``alpha`` ``[B, S, H, W, 2]``, ``sigma2`` ``[B, S, H, W]``, ``visibility`` ``[B, S, H, W]``,
     ``e_sigma2`` ``[B, H, W]`` (``sum u_i sigma2_i / (sum u_i + 1e-5)``, z units).
+
+    ``layout`` picks how the cost volumes are computed (:func:`resolve_layout`; the same
+    function and variables either way).
     """
 
     groups: int
@@ -101,6 +144,7 @@ class ProbabilisticMatcher(nn.Module):
     squared: bool = True
     min_z: float = 1e-3
     eps: float = 1e-5
+    layout: str = "auto"
 
     @nn.compact
     def __call__(self, ref_features, src_features, t, depth_range, K, E, train: bool = False):
@@ -120,16 +164,22 @@ class ProbabilisticMatcher(nn.Module):
             in_axes=(0, nn.broadcast, nn.broadcast, nn.broadcast, nn.broadcast),
             out_axes=0,
         )
+        layout = resolve_layout(self.layout, train)
         step = scan(self.groups, self.uncertainty_channels, self.sigma1, self.radius, self.squared, self.min_z,
-                    train, name="views")
+                    train, layout, name="views")
         dtype = ref_features.dtype
-        carry = (jnp.zeros((batch, num_hyp, height, width, self.groups), dtype),
-                 jnp.zeros((batch, height, width), dtype), jnp.zeros((batch, height, width), dtype))
+        first = layout == "groups_first"
+        volume = (batch, self.groups, num_hyp, height, width) if first else (batch, num_hyp, height, width, self.groups)
+        carry = (jnp.zeros(volume, dtype), jnp.zeros((batch, height, width), dtype),
+                 jnp.zeros((batch, height, width), dtype))
         xs = (jnp.swapaxes(src_features, 0, 1), jnp.swapaxes(K[:, 1:], 0, 1), jnp.swapaxes(E[:, 1:], 0, 1))
         (sum_cost, sum_u, sum_sigma), (alpha, sigma2, u) = step(carry, xs, ref_features, depth, K[:, 0], E[:, 0])
-        cost = sum_cost / (sum_u[:, None, :, :, None] + self.eps)
+        if first:
+            cost = jnp.moveaxis(sum_cost / (sum_u[:, None, None] + self.eps), 1, -1)
+        else:
+            cost = sum_cost / (sum_u[:, None, :, :, None] + self.eps)
         e_sigma2 = sum_sigma / (sum_u + self.eps)
-        logits = Regulariser(self.regulariser_channels, name="regulariser")(cost, train)
+        logits = Regulariser(self.regulariser_channels, plane_sum=first, name="regulariser")(cost, train)
         prob = jax.nn.softmax(logits, axis=1)
         return {
             "t": jnp.sum(prob * t, axis=1),
