@@ -564,15 +564,14 @@ def _write_view(paths: dict, sample: dict, maps: dict, out_shape) -> None:
     """Network outputs, cam and image of one view (each file atomically)."""
     H, W = sample["images"].shape[1:3]
     h, w = out_shape
-    K = np.asarray(sample.get("ref_K64", sample["K"][0]), np.float64)
-    E = np.asarray(sample.get("ref_E64", sample["E"][0]), np.float64)
+    K = np.asarray(sample["ref_K64"], np.float64)  # the cams as read, not float32-rounded
+    E = np.asarray(sample["ref_E64"], np.float64)
     if (h, w) != (H, W):  # a model whose depth is coarser than its input: K for the depth map
         K = layouts.scale_intrinsics(K, w / W, h / H)
     image = sample["image_uint8"]
     if image.shape[:2] != (h, w):
         image = layouts.resize_views([image], K[None], None, h, w)[0][0]
-    dmin, dmax = sample.get("ref_depth_range64", sample["depth_range"])
-    dmin, dmax = float(dmin), float(dmax)
+    dmin, dmax = sample["ref_depth_range64"]
     _atomic(paths["cam"], lambda p: io.write_cam(p, E, K, dmin, dmax))
     _atomic(paths["image"], lambda p: io.write_image(p, image))
     if sample["object_mask"] is not None:

@@ -12,7 +12,8 @@ import pytest
 
 from ds_pmnet_jax.models.ds_pmnet import DSPMNet, DSPMNetConfig
 from ds_pmnet_jax.modules.features import FeaturePyramid, features_per_view
-from ds_pmnet_jax.modules.matcher import ROW_TILE_HALO, ProbabilisticMatcher, matcher_by_row_tiles, row_tiles
+from ds_pmnet_jax.modules.matcher import (ROW_TILE_HALO, ProbabilisticMatcher, matcher_by_row_tiles, row_tiles,
+                                         window_rows)
 from test_ds_pmnet import _batch
 
 
@@ -29,6 +30,7 @@ def test_row_plan_covers_every_row_once_inside_the_image(halo):
         for tiles in range(1, 9):
             plan = row_tiles(height, tiles, halo)
             win = min(height, -(-height // min(tiles, height)) + 2 * halo)
+            assert window_rows(height, tiles, halo) == win
             covered = np.zeros(height, int)
             for start, a, b in plan:
                 assert 0 <= start and start + win <= height

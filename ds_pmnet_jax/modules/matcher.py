@@ -206,6 +206,12 @@ class _MatcherRowTile(ProbabilisticMatcher):
         return carry, ProbabilisticMatcher.__call__(self, ref_features, src_features, t, depth_range, K, E, False)
 
 
+def window_rows(height: int, tiles: int, halo: int = ROW_TILE_HALO) -> int:
+    """The rows of every window of :func:`row_tiles`: ``min(height, ceil(height / tiles) + 2 halo)``."""
+    tiles = max(1, min(int(tiles), height))
+    return min(height, -(-height // tiles) + 2 * halo)
+
+
 def row_tiles(height: int, tiles: int, halo: int = ROW_TILE_HALO) -> list[tuple[int, int, int]]:
     """Static row tiling ``[(window_start, out_start, out_stop), ...]`` of ``height`` rows.
 
@@ -215,7 +221,7 @@ def row_tiles(height: int, tiles: int, halo: int = ROW_TILE_HALO) -> list[tuple[
     """
     tiles = max(1, min(int(tiles), height))
     rows = -(-height // tiles)
-    win = min(height, rows + 2 * halo)
+    win = window_rows(height, tiles, halo)
     out, done = [], 0
     for i in range(tiles):
         o = min(i * rows, height - rows)
@@ -236,7 +242,7 @@ def matcher_by_row_tiles(matcher_kwargs: dict, tiles: int, ref_features, src_fea
     """
     height = t.shape[2]
     plan = row_tiles(height, tiles, halo)
-    win = min(height, -(-height // max(1, min(tiles, height))) + 2 * halo)
+    win = window_rows(height, tiles, halo)
     starts = [s for s, _, _ in plan]
     ref_w = jnp.stack([jax.lax.slice_in_dim(ref_features, s, s + win, axis=1) for s in starts])
     t_w = jnp.stack([jax.lax.slice_in_dim(t, s, s + win, axis=2) for s in starts])
