@@ -204,8 +204,8 @@ def bilinear_sample(
     wy0 = 1.0 - wy1
     x0i = x0.astype(np.int32)
     y0i = y0.astype(np.int32)
-    # Gathering whole channel rows of the flattened image by one clipped index is 2-3x faster
-    # on XLA:CPU than indexing [row, col].
+    # Gathering whole channel rows of the flattened image by one clipped index: on XLA:CPU
+    # about 10 % faster than indexing [row, col] (a warp at 16 x 600 x 800 x 8).
     flat = image.reshape((height * width,) + image.shape[2:])
     out = 0.0
     for dy, wy in ((0, wy0), (1, wy1)):

@@ -198,6 +198,8 @@ def test_single_output_plane_sum_is_the_conv3d(kernel):
         module = layers.Conv3d(1, (kernel,) * 3, padding=pad, plane_sum=plane_sum)
         got = np.asarray(module.apply(params, jnp.asarray(x)))
         np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5, err_msg=f"plane_sum={plane_sum}")
+    direct = layers.single_output_conv3d(jnp.asarray(x), jnp.asarray(w.transpose(2, 3, 4, 1, 0)))
+    np.testing.assert_allclose(np.asarray(direct) + 0.25, want, rtol=1e-5, atol=1e-5)
 
 
 @pytest.mark.parametrize(

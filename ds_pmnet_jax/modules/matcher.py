@@ -38,6 +38,11 @@ def resolve_layout(layout: str, train: bool) -> str:
     return layout
 
 
+def _per_pixel(x: jax.Array, layout: str) -> jax.Array:
+    """A per-pixel map ``[B, H, W]`` shaped to broadcast against a cost volume in ``layout``."""
+    return x[:, None, None] if layout == "groups_first" else x[:, None, :, :, None]
+
+
 class UncertaintyBranch(nn.Module):
     """``S_i`` -> ``alpha [B, H, W, 2]`` (softmax), ``sigma2 [B, H, W]`` (z units).
 
@@ -93,16 +98,14 @@ class SourceViewStep(nn.Module):
             # Stored once: otherwise XLA fuses the gather-based correlation into each channel sum
             # of the uncertainty branch and recomputes it there (2.5x slower at 800x600).
             cost = jax.lax.optimization_barrier(costs.groupwise_correlation_cf(ref_features, warped, self.groups))
-            weight = lambda u: u[:, None, None]  # noqa: E731
         else:
             cost = costs.groupwise_correlation(ref_features, warped, self.groups)
-            weight = lambda u: u[:, None, :, :, None]  # noqa: E731
         alpha, sigma2 = UncertaintyBranch(self.uncertainty_channels, self.sigma1, self.layout,
                                           name="uncertainty")(cost, self.train)
         sigma = jnp.stack([jnp.full_like(sigma2, self.sigma1), sigma2], axis=-1)
         u = samplers.visibility(alpha, sigma, self.radius, squared=self.squared)
         sum_cost, sum_u, sum_sigma = carry
-        carry = (sum_cost + weight(u) * cost, sum_u + u, sum_sigma + u * sigma2)
+        carry = (sum_cost + _per_pixel(u, self.layout) * cost, sum_u + u, sum_sigma + u * sigma2)
         return carry, (alpha, sigma2, u)
 
 
@@ -174,10 +177,8 @@ class ProbabilisticMatcher(nn.Module):
                  jnp.zeros((batch, height, width), dtype))
         xs = (jnp.swapaxes(src_features, 0, 1), jnp.swapaxes(K[:, 1:], 0, 1), jnp.swapaxes(E[:, 1:], 0, 1))
         (sum_cost, sum_u, sum_sigma), (alpha, sigma2, u) = step(carry, xs, ref_features, depth, K[:, 0], E[:, 0])
-        if first:
-            cost = jnp.moveaxis(sum_cost / (sum_u[:, None, None] + self.eps), 1, -1)
-        else:
-            cost = sum_cost / (sum_u[:, None, :, :, None] + self.eps)
+        cost = sum_cost / (_per_pixel(sum_u, layout) + self.eps)
+        cost = jnp.moveaxis(cost, 1, -1) if first else cost  # the regulariser's convs are channels last
         e_sigma2 = sum_sigma / (sum_u + self.eps)
         logits = Regulariser(self.regulariser_channels, plane_sum=first, name="regulariser")(cost, train)
         prob = jax.nn.softmax(logits, axis=1)
