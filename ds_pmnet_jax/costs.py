@@ -6,6 +6,8 @@ Feature maps are channels-last ``[B, H, W, C]``; cost volumes ``[B, D, H, W, G]`
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
@@ -59,14 +61,50 @@ def intra_view_correlation(features: jax.Array, radius: int) -> jax.Array:
 
     Returns:
       ``[B, H, W, (2R+1)^2]``; channel ``(dy + R) * (2R + 1) + (dx + R)``.
+
+    The forward pass runs channels first, one window row per scan step with each channel a
+    plane, which XLA:CPU fuses into one loop per row (3x to 4x faster at DS-PMNet's sizes than
+    a slice and a reduction per offset). The gradient is that of the per-offset form: the
+    fused form's own derivative takes far longer to compile (16.9 s against 0.8 s at
+    ``[2, 16, 20, 64]``).
     """
+    return _intra_view_correlation(features, int(radius))
+
+
+def _correlation_by_rows(features: jax.Array, r: int) -> jax.Array:
+    batch, height, width, channels = features.shape
+    ref = jnp.moveaxis(features, -1, 1)  # [B, C, H, W]
+    padded = jnp.pad(ref, ((0, 0), (0, 0), (r, r), (r, r)))
+
+    def row(_, dy):
+        rows = jax.lax.dynamic_slice_in_dim(padded, dy, height, axis=2)
+        return None, jnp.stack([sum(ref[:, c] * rows[:, c, :, dx:dx + width] for c in range(channels))
+                                for dx in range(2 * r + 1)], axis=-1)
+
+    _, out = jax.lax.scan(row, None, jnp.arange(2 * r + 1))  # [2R+1 (dy), B, H, W, 2R+1 (dx)]
+    out = jnp.moveaxis(out, 0, 3).reshape(batch, height, width, (2 * r + 1) ** 2)
+    return out / jnp.sqrt(jnp.asarray(channels, features.dtype))
+
+
+def _correlation_by_offsets(features: jax.Array, r: int) -> jax.Array:
     _, height, width, channels = features.shape
-    r = radius
     padded = jnp.pad(features, ((0, 0), (r, r), (r, r), (0, 0)))
-    out = []
-    for dy in range(-r, r + 1):
-        for dx in range(-r, r + 1):
-            shifted = jax.lax.dynamic_slice_in_dim(
-                jax.lax.dynamic_slice_in_dim(padded, r + dy, height, axis=1), r + dx, width, axis=2)
-            out.append(jnp.einsum("bhwc,bhwc->bhw", features, shifted))
+    out = [jnp.einsum("bhwc,bhwc->bhw", features, padded[:, r + dy:r + dy + height, r + dx:r + dx + width])
+           for dy in range(-r, r + 1) for dx in range(-r, r + 1)]
     return jnp.stack(out, axis=-1) / jnp.sqrt(jnp.asarray(channels, features.dtype))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(1,))
+def _intra_view_correlation(features: jax.Array, r: int) -> jax.Array:
+    return _correlation_by_rows(features, r)
+
+
+def _intra_view_correlation_fwd(features, r):
+    return _correlation_by_rows(features, r), features
+
+
+def _intra_view_correlation_bwd(r, features, g):
+    return jax.vjp(lambda f: _correlation_by_offsets(f, r), features)[1](g)
+
+
+_intra_view_correlation.defvjp(_intra_view_correlation_fwd, _intra_view_correlation_bwd)

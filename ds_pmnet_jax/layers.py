@@ -67,9 +67,10 @@ class Conv3d(nn.Module):
     With stride and dilation 1 along D and "same" depth padding (``kD // 2``, odd ``kD``), the
     depth taps are folded into the channels and the work is one 2D convolution over
     ``[B * D, H, W, kD * C_in]``. It is exactly the same function, and on XLA:CPU it is 5-8x
-    faster than a native 3D convolution, forward and backward. With ``plane_sum=True`` (for
-    inference), a "same" convolution to one channel (stride and dilation 1) is
-    :func:`single_output_conv3d`. Other settings use ``lax.conv_general_dilated`` in 3D.
+    faster than a native 3D convolution, forward and backward. ``depth_block = b > 1`` makes
+    one 2D convolution compute ``b`` depth planes at once (:func:`_depth_folded_conv3d`; ``b``
+    is cut down to a divisor of D): the same function again, faster for inference with few
+    channels. Other settings use ``lax.conv_general_dilated`` in 3D.
     """
 
     features: int
@@ -80,7 +81,7 @@ class Conv3d(nn.Module):
     use_bias: bool = True
     kernel_init: object = None
     bias_init: object = nn.initializers.zeros
-    plane_sum: bool = False
+    depth_block: int = 1
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -91,13 +92,9 @@ class Conv3d(nn.Module):
         pad_d = self.padding[0]
         foldable = (self.strides[0] == 1 and self.kernel_dilation[0] == 1 and kd % 2 == 1
                     and pad_d == (kd // 2, kd // 2))
-        same = all(p == (k // 2, k // 2) and k % 2 == 1 for p, k in zip(self.padding, self.kernel_size))
-        if (self.plane_sum and self.features == 1 and same and self.strides == (1, 1, 1)
-                and self.kernel_dilation == (1, 1, 1)):
-            y = single_output_conv3d(x, kernel.astype(x.dtype))
-        elif foldable:
+        if foldable:
             y = _depth_folded_conv3d(x, kernel.astype(x.dtype), self.strides[1:], tuple(self.padding[1:]),
-                                     self.kernel_dilation[1:])
+                                     self.kernel_dilation[1:], self.depth_block)
         else:
             y = jax.lax.conv_general_dilated(
                 x, kernel.astype(x.dtype), self.strides, list(self.padding), rhs_dilation=self.kernel_dilation,
@@ -107,38 +104,41 @@ class Conv3d(nn.Module):
         return y
 
 
-def _depth_folded_conv3d(x: jax.Array, kernel: jax.Array, strides_hw, padding_hw, dilation_hw) -> jax.Array:
-    """Conv3d with stride 1, dilation 1 and "same" padding along D, as one 2D convolution over
-    ``[B * D, H, W, kD * C_in]``."""
-    kd, kh, kw, cin, cout = kernel.shape
-    b, depth, h, w, _ = x.shape
-    xp = jnp.pad(x, ((0, 0), (kd // 2, kd // 2), (0, 0), (0, 0), (0, 0))) if kd > 1 else x
-    stacked = jnp.concatenate([xp[:, i:i + depth] for i in range(kd)], axis=-1) if kd > 1 else x
-    k2 = jnp.transpose(kernel, (1, 2, 0, 3, 4)).reshape(kh, kw, kd * cin, cout)
-    y = jax.lax.conv_general_dilated(stacked.reshape((b * depth, h, w, kd * cin)), k2, strides_hw, list(padding_hw),
-                                     rhs_dilation=dilation_hw, dimension_numbers=("NHWC", "HWIO", "NHWC"))
-    return y.reshape((b, depth) + y.shape[1:])
+def depth_block_size(depth: int, block: int) -> int:
+    """The largest divisor of ``depth`` that is at most ``block`` (at least 1)."""
+    return max(b for b in range(1, max(1, min(block, depth)) + 1) if depth % b == 0)
 
 
-def single_output_conv3d(x: jax.Array, kernel: jax.Array) -> jax.Array:
-    """A "same", stride-1 Conv3d to one channel as a sum of shifted, scaled channel planes.
+def _depth_folded_conv3d(x: jax.Array, kernel: jax.Array, strides_hw, padding_hw, dilation_hw,
+                         block: int = 1) -> jax.Array:
+    """Conv3d with stride 1, dilation 1 and "same" padding along D, as one 2D convolution.
 
-    ``x [B, D, H, W, C]``, ``kernel [kD, kH, kW, C, 1]`` (odd sizes) -> ``[B, D, H, W, 1]``, no
-    bias. XLA:CPU fuses the ``kD kH kW C`` terms into one loop, 2.4x faster than the folded
-    convolution at 16 x 600 x 800 x 8, where a GEMM with one output column is memory-bound. For
-    inference: differentiating it is slower than differentiating the convolution, and the
-    gradient takes seconds to compile.
+    The D axis is cut into blocks of ``b = depth_block_size(D, block)`` output planes; a block
+    reads ``b + kD - 1`` input planes, folded into the channels, and the kernel becomes a banded
+    ``[kH, kW, (b + kD - 1) C_in, b C_out]`` matrix: a 2D convolution over ``[B D / b, H, W,
+    (b + kD - 1) C_in]``. ``b = 1`` is the plain fold (``kD C_in`` channels). A larger ``b``
+    does ``(b + kD - 1) / kD`` times the arithmetic, but with few channels the wider GEMM runs
+    faster than that costs (DS-PMNet's regulariser at 800x600: see ``Regulariser``).
     """
-    kd, kh, kw, cin, _ = kernel.shape
-    depth, h, w = x.shape[1:4]
-    xc = jnp.pad(jnp.moveaxis(x, -1, 1), ((0, 0), (0, 0), (kd // 2, kd // 2), (kh // 2, kh // 2), (kw // 2, kw // 2)))
-    y = 0.0
-    for c in range(cin):
-        for a in range(kd):
-            for b in range(kh):
-                for e in range(kw):
-                    y = y + kernel[a, b, e, c, 0] * xc[:, c, a:a + depth, b:b + h, e:e + w]
-    return y[..., None]
+    kd, kh, kw, cin, cout = kernel.shape
+    batch, depth, h, w, _ = x.shape
+    b = depth_block_size(depth, block)
+    span = b + kd - 1
+    xp = jnp.pad(x, ((0, 0), (kd // 2, kd // 2), (0, 0), (0, 0), (0, 0))) if kd > 1 else x
+    if b == 1:
+        stacked = jnp.concatenate([xp[:, i:i + depth] for i in range(kd)], axis=-1) if kd > 1 else x
+    else:
+        stacked = jnp.stack([jnp.concatenate([xp[:, j * b + i] for i in range(span)], axis=-1)
+                             for j in range(depth // b)], axis=1)
+    k = jnp.transpose(kernel, (1, 2, 0, 3, 4))  # [kH, kW, kD, C_in, C_out]
+    # Output plane o of a block reads input planes o .. o + kD - 1 of it.
+    k2 = jnp.stack([jnp.pad(k, ((0, 0), (0, 0), (o, b - 1 - o), (0, 0), (0, 0))) for o in range(b)], axis=4)
+    k2 = k2.reshape(kh, kw, span * cin, b * cout)
+    y = jax.lax.conv_general_dilated(stacked.reshape((batch * (depth // b), h, w, span * cin)), k2, strides_hw,
+                                     list(padding_hw), rhs_dilation=dilation_hw,
+                                     dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    y = y.reshape((batch, depth // b) + y.shape[1:3] + (b, cout))
+    return jnp.moveaxis(y, 4, 2).reshape((batch, depth) + y.shape[2:4] + (cout,))
 
 
 def conv(
@@ -152,6 +152,7 @@ def conv(
     use_bias: bool = True,
     kernel_init=torch_kernel_init,
     bias_init=nn.initializers.zeros,
+    depth_block: int = 1,
     name: str | None = None,
 ) -> nn.Module:
     """A convolution that behaves like ``torch.nn.Conv{ndim}d`` (channels last, see module doc).
@@ -175,8 +176,28 @@ def conv(
     )
     if ndim == 3:
         kwargs["padding"] = tuple(kwargs["padding"])
-        return Conv3d(features, **kwargs)
+        return Conv3d(features, depth_block=depth_block, **kwargs)
+    if depth_block != 1:
+        raise ValueError(f"depth_block applies to 3D convolutions only, got {depth_block} with ndim={ndim}")
     return nn.Conv(features, **kwargs)
+
+
+class PointwiseWeights(nn.Module):
+    """The variables of ``conv(features, 1, use_bias=use_bias)`` for a ``C_in``-channel input
+    (``kernel [1, 1, C_in, features]``, ``bias [features]``, the same initialisers), returned
+    as a matrix ``[C_in, features]`` and a bias (zeros without one), for code that composes
+    1x1 convolutions algebraically instead of applying them."""
+
+    features: int
+    in_features: int
+    use_bias: bool = True
+
+    @nn.compact
+    def __call__(self) -> tuple[jax.Array, jax.Array]:
+        kernel = self.param("kernel", torch_kernel_init, (1, 1, self.in_features, self.features))
+        bias = (self.param("bias", nn.initializers.zeros, (self.features,)) if self.use_bias
+                else jnp.zeros((self.features,), jnp.float32))
+        return kernel[0, 0], bias
 
 
 def batch_norm(train: bool, name: str | None = None) -> nn.BatchNorm:
@@ -192,6 +213,7 @@ class _ConvBnBase(nn.Module):
     stride: int | Sequence[int] = 1
     padding: int | Sequence[int] | None = None
     dilation: int | Sequence[int] = 1
+    depth_block: int = 1  # 3D only: see Conv3d
 
     ndim = 2
 
@@ -208,6 +230,7 @@ class _ConvBnBase(nn.Module):
             padding=self.padding,
             dilation=self.dilation,
             use_bias=False,
+            depth_block=self.depth_block,
             name="conv",
         )(x)
         x = batch_norm(train, name="bn")(x)

@@ -284,6 +284,63 @@ def uniform_perturbation(mu: jax.Array, half_range: jax.Array, num: int) -> jax.
     return jnp.clip(mu[:, None] + half_range[:, None] * q[None, :, None, None], 0.0, 1.0)
 
 
+def sorting_network(num: int) -> tuple[tuple[int, int], ...]:
+    """Batcher's odd-even merge sort for ``num`` inputs: compare-exchange pairs ``(i, j)``,
+    ``i < j``, to apply in order (the smaller value goes to ``i``). Any ``num >= 1``; about
+    ``num log2(num)^2 / 4`` pairs (63 for 16, 132 for 24)."""
+    pairs = []
+    p = 1
+    while p < num:
+        k = p
+        while k >= 1:
+            for j in range(k % p, num - k, 2 * k):
+                for i in range(min(k, num - j - k)):
+                    if (i + j) // (2 * p) == (i + j + k) // (2 * p):
+                        pairs.append((i + j, i + j + k))
+            k //= 2
+        p *= 2
+    return tuple(pairs)
+
+
+def sort_hypotheses(t: jax.Array) -> jax.Array:
+    """Sort a hypothesis stack ``[B, D, H, W]`` ascending along D: the values and the gradient
+    of ``jnp.sort(t, axis=1)``.
+
+    The forward pass is a sorting network of elementwise ``minimum``/``maximum`` on the D
+    planes, which XLA:CPU fuses into a few loops; its sort of a non-minor axis is a comparison
+    sort per pixel (at 800x600 with D = 16, 0.04 s against 0.46 s). The input is stored first:
+    otherwise XLA fuses what makes it (the propagation's gather, say) into the comparators and
+    computes it many times over. The gradient is ``jnp.sort``'s (each place's cotangent goes to
+    the input that lands there): differentiating the network instead takes many seconds to
+    compile (18 s against 0.2 s for the gradient at D = 24).
+    """
+    return _sort_hypotheses(t)
+
+
+def _sorted_by_network(t: jax.Array) -> jax.Array:
+    t = jax.lax.optimization_barrier(t)
+    planes = [t[:, i] for i in range(t.shape[1])]
+    for i, j in sorting_network(len(planes)):
+        planes[i], planes[j] = jnp.minimum(planes[i], planes[j]), jnp.maximum(planes[i], planes[j])
+    return jnp.stack(planes, axis=1)
+
+
+@jax.custom_vjp
+def _sort_hypotheses(t: jax.Array) -> jax.Array:
+    return _sorted_by_network(t)
+
+
+def _sort_hypotheses_fwd(t):
+    return _sorted_by_network(t), t
+
+
+def _sort_hypotheses_bwd(t, g):
+    return jax.vjp(lambda x: jnp.sort(x, axis=1), t)[1](g)
+
+
+_sort_hypotheses.defvjp(_sort_hypotheses_fwd, _sort_hypotheses_bwd)
+
+
 # ---------------------------------------------------------------------------------------------
 # Upsampling of depth-like maps
 # ---------------------------------------------------------------------------------------------

@@ -123,6 +123,9 @@ def test_base_pattern_and_config_validation():
         DSPMNetConfig(m1=(0, 20, 8, 8))
     with pytest.raises(ValueError, match="matcher_layout"):
         DSPMNetConfig(matcher_layout="nchw")
+    for blocks in ((2, 4), (1, 0, 1)):
+        with pytest.raises(ValueError, match="regulariser_depth_blocks"):
+            DSPMNetConfig(regulariser_depth_blocks=blocks)
     assert DSPMNetConfig().unit(1) == pytest.approx(1 / 48) and DSPMNetConfig().unit(3) == pytest.approx(1 / 192)
 
 
@@ -221,6 +224,39 @@ def test_shape_contracts(height, width, views):
         assert out["e_sigma2"][level - 1].shape == (B, hh, ww)
         assert out["flows"][level - 1].shape == (B, 16, hh, ww, 2)
     assert [cfg.num_hypotheses(l) for l in range(1, 5)] == [48, 24, 16, 16]
+
+
+@pytest.mark.parametrize("channels", [(64, 32, 16, 8), (64, 32, 16)])
+def test_feature_pyramid_top_down_path_matches_numpy(channels):
+    # The finest output is computed algebraically (no 64-channel sum at that scale); check every
+    # output against the literal top-down path in numpy and OpenCV, from the trunk's activations.
+    import cv2
+
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.uniform(size=(2, 32, 48, 3)), jnp.float32)
+    fpn = FeaturePyramid(channels)
+    variables = fpn.init(jax.random.key(0), x)
+    params = jax.tree_util.tree_map(lambda a: a + 0.1 * rng.normal(size=a.shape).astype(np.float32),
+                                    variables["params"])  # non-zero biases
+    variables = {"params": params, "batch_stats": variables["batch_stats"]}
+    outs, state = fpn.apply(variables, x, capture_intermediates=True)
+    act = {k: np.asarray(v["__call__"][0], np.float64) for k, v in state["intermediates"].items() if k.startswith("conv")}
+    p = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float64), params)
+
+    def up(a):  # cv2's bilinear resize, half-pixel centres: the reference for upsample_bilinear
+        return np.stack([cv2.resize(im, (2 * im.shape[1], 2 * im.shape[0]), interpolation=cv2.INTER_LINEAR)
+                         for im in a])
+
+    intra = act["conv10"]
+    expected = [intra @ p["output1"]["kernel"][0, 0]]
+    for level, lateral in enumerate(("conv7", "conv4", "conv1")[: len(channels) - 1], start=2):
+        inner = p[f"inner{level - 1}"]
+        intra = up(intra) + act[lateral] @ inner["kernel"][0, 0] + inner["bias"]
+        expected.append(intra @ p[f"output{level}"]["kernel"][0, 0])
+    assert len(outs) == len(channels)
+    for got, want in zip(outs, expected):
+        assert got.shape == want.shape
+        np.testing.assert_allclose(np.asarray(got), want, rtol=1e-4, atol=1e-4 * np.abs(want).max())
 
 
 def test_bad_inputs_raise():

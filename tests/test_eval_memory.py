@@ -135,3 +135,19 @@ def test_model_with_row_windows_equals_the_untiled_forward():
     want, got = plain(variables), saved(variables)
     for key in ("depth", "confidence", "uncertainty", "mixture_confidence"):
         np.testing.assert_allclose(got[key], want[key], atol=1e-4, err_msg=key)
+
+
+def test_regulariser_depth_blocks_compute_the_same_function_for_inference_only():
+    kwargs = dict(groups=4, uncertainty_channels=(8, 4), regulariser_channels=4)
+    inputs = _matcher_inputs(seed=7)
+    num_hyp, channels = inputs[2].shape[1], kwargs["regulariser_channels"]
+    variables = _perturb(ProbabilisticMatcher(**kwargs).init(jax.random.key(0), *inputs))
+    plain, blocked = (ProbabilisticMatcher(**kwargs, regulariser_depth_blocks=b) for b in ((1, 1, 1), (2, 4, 16)))
+    want, got = plain.apply(variables, *inputs), blocked.apply(variables, *inputs)
+    for key in want:
+        np.testing.assert_allclose(got[key], want[key], atol=1e-5, err_msg=key)
+    # Inference runs conv1 on blocks of 4 planes ((4 + 2) x 4 channels); training keeps one plane.
+    assert f",{6 * channels}]" in str(jax.make_jaxpr(lambda *a: blocked.apply(variables, *a))(*inputs))
+    train_jaxpr = str(jax.make_jaxpr(lambda *a: blocked.apply(variables, *a, True, mutable=["batch_stats"]))(*inputs))
+    assert f",{6 * channels}]" not in train_jaxpr and f",{3 * channels}]" in train_jaxpr
+    assert num_hyp % 4 == 0

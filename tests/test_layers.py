@@ -35,16 +35,18 @@ def _ref_conv2d(x, w, stride, pad, dil, bias=None):
 
 
 def _ref_conv3d(x, w, stride, pad):
-    """conv3d by loops: x [B, C, D, H, W], w [O, C, kD, kH, kW]."""
+    """conv3d by loops: x [B, C, D, H, W], w [O, C, kD, kH, kW]; stride and pad an int or one per axis."""
     b, c, d, h, wd = x.shape
     o, _, kd, kh, kw = w.shape
-    xp = np.pad(x, ((0, 0), (0, 0), (pad, pad), (pad, pad), (pad, pad)))
-    dims = [(n + 2 * pad - k) // stride + 1 for n, k in zip((d, h, wd), (kd, kh, kw))]
+    st = (stride,) * 3 if isinstance(stride, int) else tuple(stride)
+    pd = (pad,) * 3 if isinstance(pad, int) else tuple(pad)
+    xp = np.pad(x, ((0, 0), (0, 0)) + tuple((p, p) for p in pd))
+    dims = [(n + 2 * p - k) // s + 1 for n, k, s, p in zip((d, h, wd), (kd, kh, kw), st, pd)]
     out = np.zeros((b, o, *dims), np.float64)
     for z in range(dims[0]):
         for i in range(dims[1]):
             for j in range(dims[2]):
-                patch = xp[:, :, z * stride:z * stride + kd, i * stride:i * stride + kh, j * stride:j * stride + kw]
+                patch = xp[:, :, z * st[0]:z * st[0] + kd, i * st[1]:i * st[1] + kh, j * st[2]:j * st[2] + kw]
                 out[:, :, z, i, j] = np.einsum("bcdhw,ocdhw->bo", patch, w)
     return out
 
@@ -185,21 +187,37 @@ def test_pointwise_channels_first_block_is_conv3d_bn_relu():
         np.testing.assert_allclose(got_upd["batch_stats"]["bn"][key], want_upd["batch_stats"]["bn"][key], rtol=1e-5)
 
 
-@pytest.mark.parametrize("kernel", [1, 3])
-def test_single_output_plane_sum_is_the_conv3d(kernel):
-    rng = np.random.default_rng(kernel)
-    x = rng.normal(size=(2, 5, 6, 7, 3)).astype(np.float32)
-    w = rng.normal(0, 0.3, (1, 3, kernel, kernel, kernel)).astype(np.float32)  # torch OIDHW
-    params = {"params": {"kernel": w.transpose(2, 3, 4, 1, 0), "bias": np.float32([0.25])}}
-    pad = ((kernel // 2, kernel // 2),) * 3
-    want = _ref_conv3d(np.asarray(x, np.float64).transpose(0, 4, 1, 2, 3), w.astype(np.float64), 1, kernel // 2)
-    want = want.transpose(0, 2, 3, 4, 1) + 0.25
-    for plane_sum in (False, True):
-        module = layers.Conv3d(1, (kernel,) * 3, padding=pad, plane_sum=plane_sum)
-        got = np.asarray(module.apply(params, jnp.asarray(x)))
-        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5, err_msg=f"plane_sum={plane_sum}")
-    direct = layers.single_output_conv3d(jnp.asarray(x), jnp.asarray(w.transpose(2, 3, 4, 1, 0)))
-    np.testing.assert_allclose(np.asarray(direct) + 0.25, want, rtol=1e-5, atol=1e-5)
+def test_depth_block_size_is_the_largest_divisor():
+    assert [layers.depth_block_size(16, b) for b in (1, 2, 3, 4, 5, 16, 40)] == [1, 2, 2, 4, 4, 16, 16]
+    assert [layers.depth_block_size(5, b) for b in (1, 2, 4, 5, 8)] == [1, 1, 1, 5, 5]
+    assert layers.depth_block_size(7, 0) == 1
+
+
+@pytest.mark.parametrize("depth,block", [(8, 2), (8, 4), (8, 8), (6, 3), (5, 4)])
+@pytest.mark.parametrize("kernel,stride,padding", [((3, 3, 3), 1, 1), ((3, 1, 3), 1, (1, 0, 1)), ((1, 3, 3), 2, (0, 1, 1))])
+def test_depth_blocked_conv3d_matches_torch_loop(depth, block, kernel, stride, padding):
+    rng = np.random.default_rng(depth * 10 + block)
+    cin, cout = 3, 2
+    x = rng.normal(size=(2, depth, 6, 7, cin)).astype(np.float32)
+    w = rng.normal(0, 0.3, (cout, cin) + kernel).astype(np.float32)  # torch OIDHW
+    pads = (padding,) * 3 if isinstance(padding, int) else padding
+    module = layers.Conv3d(cout, kernel, strides=(1, stride, stride), padding=tuple((p, p) for p in pads),
+                           depth_block=block)
+    params = {"params": {"kernel": w.transpose(2, 3, 4, 1, 0), "bias": np.float32([0.25, -0.5])}}
+    got = np.asarray(module.apply(params, jnp.asarray(x)))
+    want = _ref_conv3d(np.asarray(x, np.float64).transpose(0, 4, 1, 2, 3), w.astype(np.float64), (1, stride, stride),
+                       pads).transpose(0, 2, 3, 4, 1) + np.float64([0.25, -0.5])
+    assert got.shape == want.shape
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    # The block is really used: one 2D convolution over (b + kD - 1) C_in channels.
+    b = layers.depth_block_size(depth, block)
+    jaxpr = str(jax.make_jaxpr(lambda a: module.apply(params, a))(jnp.asarray(x)))
+    assert f"f32[{2 * depth // b},6,7,{(b + kernel[0] - 1) * cin}]" in jaxpr
+
+
+def test_depth_blocks_need_a_3d_convolution():
+    with pytest.raises(ValueError, match="3D convolutions only"):
+        layers.conv(4, 3, depth_block=2)
 
 
 @pytest.mark.parametrize(

@@ -273,6 +273,7 @@ def _public_cases():
         "flow_gather_field": (lambda f: s.flow_gather(f, offs), field),
         "upsample_nearest": (s.upsample_nearest, field),
         "upsample_bilinear": (s.upsample_bilinear, field),
+        "sort_hypotheses": (s.sort_hypotheses, u),
     }
 
 
@@ -288,6 +289,33 @@ def test_public_functions_jit_vmap_grad(name):
     np.testing.assert_allclose(np.asarray(batched[1]), np.asarray(eager), rtol=1e-5, atol=1e-6)
     grad = jax.grad(lambda a: jnp.sum(fn(a)))(x)
     assert np.all(np.isfinite(np.asarray(grad)))
+
+
+@pytest.mark.parametrize("num", range(1, 13))
+def test_sorting_network_sorts_every_binary_input(num):
+    # The 0-1 principle: a comparator network that sorts all 2^n binary inputs sorts everything.
+    bits = (np.arange(2**num)[:, None] >> np.arange(num)[None]) & 1
+    out = bits.copy()
+    for i, j in s.sorting_network(num):
+        assert 0 <= i < j < num
+        out[:, i], out[:, j] = np.minimum(out[:, i], out[:, j]), np.maximum(out[:, i], out[:, j])
+    np.testing.assert_array_equal(out, np.sort(bits, axis=1))
+
+
+@pytest.mark.parametrize("num", [2, 7, 16, 24, 33, 48])
+def test_sort_hypotheses_values_and_gradient_match_sort(num):
+    rng = np.random.default_rng(num)
+    t = rng.uniform(size=(2, num, 5, 6)).astype(np.float32)
+    t[0, :2] = 1.0  # ties (the clamp at d_min makes them) sort to equal values
+    np.testing.assert_array_equal(np.asarray(jax.jit(s.sort_hypotheses)(t)), np.sort(t, axis=1))
+    # With distinct values, each output place passes its cotangent to the input that lands there.
+    t = np.argsort(rng.uniform(size=(2, num, 5, 6)), axis=1).astype(np.float32) / num
+    w = rng.normal(size=t.shape).astype(np.float32)
+    grad = jax.grad(lambda x: jnp.sum(w * s.sort_hypotheses(x)))(jnp.asarray(t))
+    expected = np.empty_like(t)
+    np.put_along_axis(expected, np.argsort(t, axis=1), w, axis=1)
+    np.testing.assert_allclose(np.asarray(grad), expected, rtol=0, atol=0)
+    assert len(s.sorting_network(16)) == 63
 
 
 def test_stratified_init_jitted_and_batched():

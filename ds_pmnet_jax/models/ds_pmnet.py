@@ -45,6 +45,10 @@ class DSPMNetConfig:
       corr_radius: R1 of the intra-view correlation; decoder_width, decoder_blocks,
         decoder_slope: the plane-flow decoder; flow_upsample: how F_1 is upsampled in eq. 3.
       uncertainty_channels, regulariser_channels: matcher widths.
+      regulariser_depth_blocks: inference only (``train=False``): for each of the regulariser's
+        three 3x3x3 convolutions, how many hypothesis planes one 2D convolution computes at once
+        (``layers.Conv3d.depth_block``); the same function, a speed setting. Training uses
+        ``(1, 1, 1)``, the plain depth fold.
       sigma1: the fixed sigma of the first Laplace component (z units);
       visibility_radius: R2; visibility_squared: eq. 5 as printed (True) or the plain interval
         probability (False).
@@ -80,6 +84,7 @@ class DSPMNetConfig:
     flow_upsample: str = "bilinear"
     uncertainty_channels: tuple = (16, 8)
     regulariser_channels: int = 8
+    regulariser_depth_blocks: tuple = (2, 4, 16)
     sigma1: float = 1.0
     visibility_radius: float = 1.0
     visibility_squared: bool = True
@@ -101,6 +106,9 @@ class DSPMNetConfig:
             raise ValueError(f"DSPMNetConfig.perturbation must be 'laplace' or 'uniform', got {self.perturbation!r}")
         if self.matcher_layout not in LAYOUTS:
             raise ValueError(f"DSPMNetConfig.matcher_layout must be one of {LAYOUTS}, got {self.matcher_layout!r}")
+        if len(self.regulariser_depth_blocks) != 3 or min(self.regulariser_depth_blocks) < 1:
+            raise ValueError("DSPMNetConfig.regulariser_depth_blocks needs three values >= 1, got "
+                             f"{self.regulariser_depth_blocks}")
         if self.m1[0] != 0:
             raise ValueError("DSPMNetConfig.m1[0] must be 0: level 1 has no previous estimate to propagate")
         if any(m > self.num_neighbors for m in self.m1):
@@ -195,10 +203,11 @@ class DSPMNet(nn.Module):
                 m1 = cfg.m1[level - 1]
                 if m1:
                     parts.append(samplers.flow_gather(mu_up, flows[level - 1][:, :m1]))
-                hyps = jnp.sort(jnp.concatenate(parts, axis=1), axis=1)
+                hyps = samplers.sort_hypotheses(jnp.concatenate(parts, axis=1))
             K_l = geometry.intrinsics_at_level(K, level, NUM_LEVELS, xnp=jnp)
             matcher_kwargs = dict(groups=cfg.groups[level - 1], uncertainty_channels=cfg.uncertainty_channels,
-                                  regulariser_channels=cfg.regulariser_channels, sigma1=cfg.sigma1,
+                                  regulariser_channels=cfg.regulariser_channels,
+                                  regulariser_depth_blocks=cfg.regulariser_depth_blocks, sigma1=cfg.sigma1,
                                   radius=cfg.visibility_radius, squared=cfg.visibility_squared, min_z=cfg.min_z,
                                   layout=cfg.matcher_layout)
             matcher_in = (feats[level - 1][:, 0], feats[level - 1][:, 1:], hyps, depth_range, K_l, E)

@@ -421,7 +421,7 @@ class PatchMatchStage(nn.Module):
                 if self.has_propagation and not (self.stage == 1 and it == iterations):
                     mid = hyp[:, hyp.shape[1] // 2]
                     propagated = _read(mid[..., None], propa_pos)[..., 0]  # [B, N, h, w]
-                    hyp = jnp.sort(jnp.concatenate([hyp, propagated], axis=1), axis=1)
+                    hyp = samplers.sort_hypotheses(jnp.concatenate([hyp, propagated], axis=1))
             hyp_eval.append(hyp)
 
             weight = depth_weight(hyp, depth_min, depth_max, eval_pos, interval_scale)

@@ -10,6 +10,8 @@ a softmax over the hypotheses, and an expectation in normalised inverse depth ``
 
 from __future__ import annotations
 
+import functools
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -61,7 +63,11 @@ class UncertaintyBranch(nn.Module):
         if self.layout == "groups_first":
             x = PointwiseConv3dBnReLU(self.channels[0], name="embed0")(cost, train)
             x = PointwiseConv3dBnReLU(self.channels[1], name="embed1")(x, train)
-            embedding = jnp.moveaxis(jnp.concatenate([jnp.max(x, axis=2), jnp.mean(x, axis=2)], axis=1), 1, -1)
+            # Max and mean over D as elementwise chains over the D planes: one pass over the
+            # volume, where two reductions over a non-minor axis read it twice (1.5x faster).
+            planes = [x[:, :, d] for d in range(x.shape[2])]
+            pooled = [functools.reduce(jnp.maximum, planes), sum(planes) / len(planes)]
+            embedding = jnp.moveaxis(jnp.concatenate(pooled, axis=1), 1, -1)
         else:
             x = Conv3dBnReLU(self.channels[0], 1, 1, 0, name="embed0")(cost, train)
             x = Conv3dBnReLU(self.channels[1], 1, 1, 0, name="embed1")(x, train)
@@ -111,17 +117,20 @@ class SourceViewStep(nn.Module):
 
 class Regulariser(nn.Module):
     """3D CNN over the unified cost: Conv3d 3x3x3 ``G -> c`` (BN, ReLU), ``c -> c`` (BN, ReLU),
-    ``c -> 1``. ``[B, D, H, W, G] -> [B, D, H, W]`` logits. ``plane_sum`` computes the last
-    layer as :func:`layers.single_output_conv3d` (the same function, faster for inference)."""
+    ``c -> 1``. ``[B, D, H, W, G] -> [B, D, H, W]`` logits. ``depth_blocks`` are the three
+    layers' ``Conv3d.depth_block``: the same function, a speed setting. At 800x600 with D = 16
+    and G = 4 this network took 1.06 s with ``(2, 4, 16)`` and 1.83 s with ``(1, 1, 1)``; a
+    DS-PMNet training step at 128x160 compiled in 42 s instead of 29 s and ran no faster."""
 
     channels: int = 8
-    plane_sum: bool = False
+    depth_blocks: tuple[int, int, int] = (1, 1, 1)
 
     @nn.compact
     def __call__(self, cost: jax.Array, train: bool = False) -> jax.Array:
-        x = Conv3dBnReLU(self.channels, 3, name="conv0")(cost, train)
-        x = Conv3dBnReLU(self.channels, 3, name="conv1")(x, train)
-        return Conv3d(1, (3, 3, 3), padding=((1, 1),) * 3, plane_sum=self.plane_sum, name="conv2")(x)[..., 0]
+        b0, b1, b2 = self.depth_blocks
+        x = Conv3dBnReLU(self.channels, 3, depth_block=b0, name="conv0")(cost, train)
+        x = Conv3dBnReLU(self.channels, 3, depth_block=b1, name="conv1")(x, train)
+        return Conv3d(1, (3, 3, 3), padding=((1, 1),) * 3, depth_block=b2, name="conv2")(x)[..., 0]
 
 
 class ProbabilisticMatcher(nn.Module):
@@ -136,12 +145,14 @@ class ProbabilisticMatcher(nn.Module):
     ``e_sigma2`` ``[B, H, W]`` (``sum u_i sigma2_i / (sum u_i + 1e-5)``, z units).
 
     ``layout`` picks how the cost volumes are computed (:func:`resolve_layout`; the same
-    function and variables either way).
+    function and variables either way). ``regulariser_depth_blocks`` are the regulariser's
+    ``depth_blocks`` for inference; training uses ``(1, 1, 1)``.
     """
 
     groups: int
     uncertainty_channels: tuple[int, int] = (16, 8)
     regulariser_channels: int = 8
+    regulariser_depth_blocks: tuple[int, int, int] = (1, 1, 1)
     sigma1: float = 1.0
     radius: float = 1.0
     squared: bool = True
@@ -180,7 +191,8 @@ class ProbabilisticMatcher(nn.Module):
         cost = sum_cost / (_per_pixel(sum_u, layout) + self.eps)
         cost = jnp.moveaxis(cost, 1, -1) if first else cost  # the regulariser's convs are channels last
         e_sigma2 = sum_sigma / (sum_u + self.eps)
-        logits = Regulariser(self.regulariser_channels, plane_sum=first, name="regulariser")(cost, train)
+        blocks = (1, 1, 1) if train else tuple(self.regulariser_depth_blocks)
+        logits = Regulariser(self.regulariser_channels, depth_blocks=blocks, name="regulariser")(cost, train)
         prob = jax.nn.softmax(logits, axis=1)
         return {
             "t": jnp.sum(prob * t, axis=1),
