@@ -49,6 +49,7 @@ def groupwise_correlation_cf(ref: jax.Array, warped: jax.Array, groups: int) -> 
                       for g in range(groups)], axis=1)
 
 
+@functools.partial(jax.custom_vjp, nondiff_argnums=(1,))
 def intra_view_correlation(features: jax.Array, radius: int) -> jax.Array:
     """Self-similarity of a feature map within a square window (eq. 2).
 
@@ -62,17 +63,13 @@ def intra_view_correlation(features: jax.Array, radius: int) -> jax.Array:
     Returns:
       ``[B, H, W, (2R+1)^2]``; channel ``(dy + R) * (2R + 1) + (dx + R)``.
 
-    The forward pass runs channels first, one window row per scan step with each channel a
-    plane, which XLA:CPU fuses into one loop per row (3x to 4x faster at DS-PMNet's sizes than
-    a slice and a reduction per offset). The gradient is that of the per-offset form: the
-    fused form's own derivative takes far longer to compile (16.9 s against 0.8 s at
-    ``[2, 16, 20, 64]``).
+    Evaluated, it runs channels first, one window row per scan step with each channel a plane,
+    which XLA:CPU fuses into one loop per row (3x to 4x faster at DS-PMNet's sizes than a slice
+    and a reduction per offset). Differentiated, it is the per-offset form: the fused form's own
+    derivative takes far longer to compile (16.9 s against 0.8 s at ``[2, 16, 20, 64]``).
     """
-    return _intra_view_correlation(features, int(radius))
-
-
-def _correlation_by_rows(features: jax.Array, r: int) -> jax.Array:
     batch, height, width, channels = features.shape
+    r = radius
     ref = jnp.moveaxis(features, -1, 1)  # [B, C, H, W]
     padded = jnp.pad(ref, ((0, 0), (0, 0), (r, r), (r, r)))
 
@@ -87,6 +84,7 @@ def _correlation_by_rows(features: jax.Array, r: int) -> jax.Array:
 
 
 def _correlation_by_offsets(features: jax.Array, r: int) -> jax.Array:
+    """:func:`intra_view_correlation` as one slice and channel reduction per offset."""
     _, height, width, channels = features.shape
     padded = jnp.pad(features, ((0, 0), (r, r), (r, r), (0, 0)))
     out = [jnp.einsum("bhwc,bhwc->bhw", features, padded[:, r + dy:r + dy + height, r + dx:r + dx + width])
@@ -94,17 +92,5 @@ def _correlation_by_offsets(features: jax.Array, r: int) -> jax.Array:
     return jnp.stack(out, axis=-1) / jnp.sqrt(jnp.asarray(channels, features.dtype))
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(1,))
-def _intra_view_correlation(features: jax.Array, r: int) -> jax.Array:
-    return _correlation_by_rows(features, r)
-
-
-def _intra_view_correlation_fwd(features, r):
-    return _correlation_by_rows(features, r), features
-
-
-def _intra_view_correlation_bwd(r, features, g):
-    return jax.vjp(lambda f: _correlation_by_offsets(f, r), features)[1](g)
-
-
-_intra_view_correlation.defvjp(_intra_view_correlation_fwd, _intra_view_correlation_bwd)
+intra_view_correlation.defvjp(lambda features, r: jax.vjp(lambda f: _correlation_by_offsets(f, r), features),
+                              lambda r, vjp_fn, g: vjp_fn(g))

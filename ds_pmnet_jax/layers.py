@@ -125,11 +125,8 @@ def _depth_folded_conv3d(x: jax.Array, kernel: jax.Array, strides_hw, padding_hw
     b = depth_block_size(depth, block)
     span = b + kd - 1
     xp = jnp.pad(x, ((0, 0), (kd // 2, kd // 2), (0, 0), (0, 0), (0, 0))) if kd > 1 else x
-    if b == 1:
-        stacked = jnp.concatenate([xp[:, i:i + depth] for i in range(kd)], axis=-1) if kd > 1 else x
-    else:
-        stacked = jnp.stack([jnp.concatenate([xp[:, j * b + i] for i in range(span)], axis=-1)
-                             for j in range(depth // b)], axis=1)
+    # Input plane i of block j is padded plane j b + i: a stride-b slice per i.
+    stacked = jnp.concatenate([xp[:, i:i + depth:b] for i in range(span)], axis=-1) if span > 1 else x
     k = jnp.transpose(kernel, (1, 2, 0, 3, 4))  # [kH, kW, kD, C_in, C_out]
     # Output plane o of a block reads input planes o .. o + kD - 1 of it.
     k2 = jnp.stack([jnp.pad(k, ((0, 0), (0, 0), (o, b - 1 - o), (0, 0), (0, 0))) for o in range(b)], axis=4)

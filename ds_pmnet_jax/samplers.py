@@ -302,22 +302,19 @@ def sorting_network(num: int) -> tuple[tuple[int, int], ...]:
     return tuple(pairs)
 
 
+@jax.custom_vjp
 def sort_hypotheses(t: jax.Array) -> jax.Array:
     """Sort a hypothesis stack ``[B, D, H, W]`` ascending along D: the values and the gradient
     of ``jnp.sort(t, axis=1)``.
 
-    The forward pass is a sorting network of elementwise ``minimum``/``maximum`` on the D
-    planes, which XLA:CPU fuses into a few loops; its sort of a non-minor axis is a comparison
-    sort per pixel (at 800x600 with D = 16, 0.04 s against 0.46 s). The input is stored first:
+    Evaluated, it is a sorting network of elementwise ``minimum``/``maximum`` on the D planes,
+    which XLA:CPU fuses into a few loops; its sort of a non-minor axis is a comparison sort per
+    pixel (at 800x600 with D = 16, 0.04 s against 0.46 s). The input is stored first:
     otherwise XLA fuses what makes it (the propagation's gather, say) into the comparators and
-    computes it many times over. The gradient is ``jnp.sort``'s (each place's cotangent goes to
-    the input that lands there): differentiating the network instead takes many seconds to
-    compile (18 s against 0.2 s for the gradient at D = 24).
+    computes it many times over. Differentiated, it is ``jnp.sort`` itself (each place's
+    cotangent goes to the input that lands there): differentiating the network takes many
+    seconds to compile (18 s against 0.2 s for the gradient at D = 24).
     """
-    return _sort_hypotheses(t)
-
-
-def _sorted_by_network(t: jax.Array) -> jax.Array:
     t = jax.lax.optimization_barrier(t)
     planes = [t[:, i] for i in range(t.shape[1])]
     for i, j in sorting_network(len(planes)):
@@ -325,20 +322,7 @@ def _sorted_by_network(t: jax.Array) -> jax.Array:
     return jnp.stack(planes, axis=1)
 
 
-@jax.custom_vjp
-def _sort_hypotheses(t: jax.Array) -> jax.Array:
-    return _sorted_by_network(t)
-
-
-def _sort_hypotheses_fwd(t):
-    return _sorted_by_network(t), t
-
-
-def _sort_hypotheses_bwd(t, g):
-    return jax.vjp(lambda x: jnp.sort(x, axis=1), t)[1](g)
-
-
-_sort_hypotheses.defvjp(_sort_hypotheses_fwd, _sort_hypotheses_bwd)
+sort_hypotheses.defvjp(lambda t: jax.vjp(lambda x: jnp.sort(x, axis=1), t), lambda vjp_fn, g: vjp_fn(g))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -67,6 +67,14 @@ def test_intra_view_correlation_matches_numpy_loop():
                         np.testing.assert_allclose(out[b, y, x, (dy + R) * (2 * R + 1) + dx + R], ref, atol=1e-5)
 
 
+def test_intra_view_correlation_gradient_matches_finite_differences():
+    # Its gradient comes from a custom VJP (the per-offset form's): check it numerically.
+    from jax.test_util import check_grads
+
+    feat = jnp.asarray(np.random.default_rng(1).normal(size=(1, 4, 5, 3)), jnp.float32)
+    check_grads(lambda f: costs.intra_view_correlation(f, 2), (feat,), order=1, modes=["rev"], atol=2e-2, rtol=2e-2)
+
+
 def test_groupwise_correlation_matches_numpy():
     rng = np.random.default_rng(1)
     ref = rng.normal(size=(2, 4, 5, 8)).astype(np.float32)

@@ -51,15 +51,15 @@ class FeaturePyramid(nn.Module):
         outs = [conv(self.channels[0], 1, use_bias=False, name="output1")(conv10)]
         intra = conv10  # the top-down path carries 64 channels, as in PatchmatchNet
         laterals = (conv7, conv4, conv1)[: len(self.channels) - 1]
-        for level, lateral in enumerate(laterals, start=2):
-            if level <= len(laterals):
-                intra = samplers.upsample_bilinear(intra) + conv(64, 1, name=f"inner{level - 1}")(lateral)
-                outs.append(conv(self.channels[level - 1], 1, use_bias=False, name=f"output{level}")(intra))
-                continue
+        for level, lateral in enumerate(laterals[:-1], start=2):
+            intra = samplers.upsample_bilinear(intra) + conv(64, 1, name=f"inner{level - 1}")(lateral)
+            outs.append(conv(self.channels[level - 1], 1, use_bias=False, name=f"output{level}")(intra))
+        if laterals:
             # The finest output, output(up(intra) + inner(lateral)), is linear in both terms, and the
             # bilinear upsampling commutes with a 1x1 convolution: computed as up(intra W_out) +
-            # lateral (W_in W_out) + b_in W_out, it never forms the 64-channel sum at this
-            # resolution (at full resolution that sum and its 1x1 convolutions took 2/3 of the pyramid's time).
+            # lateral (W_in W_out) + b_in W_out, it never forms the 64-channel sum at this resolution
+            # (at full resolution that sum and its 1x1 convolutions took 2/3 of the pyramid's time).
+            level, lateral = len(laterals) + 1, laterals[-1]
             w_in, b_in = PointwiseWeights(64, lateral.shape[-1], name=f"inner{level - 1}")()
             w_out, _ = PointwiseWeights(self.channels[level - 1], 64, use_bias=False, name=f"output{level}")()
             w_in, b_in, w_out = (a.astype(x.dtype) for a in (w_in, b_in, w_out))
