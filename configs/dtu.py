@@ -8,7 +8,10 @@ propagation and the Laplace-mixture perturbation.
 
 Data: the MVSNet/PatchmatchNet DTU training folder (``Cameras/``, ``Rectified/``,
 ``Depths_raw/`` or ``Depths/``) and the MVSNet scan lists (``lists/dtu/train.txt``,
-``lists/dtu/val.txt``); pass their locations as overrides:
+``lists/dtu/val.txt``); pass their locations as overrides. MVSNet's ``Cameras/`` end in
+``425 2.5`` (DEPTH_MIN DEPTH_INTERVAL, 192 planes: 425 to 902.5), hence
+``depth_line="min_interval"``; with PatchmatchNet's ``Cameras_1/`` (DEPTH_MIN DEPTH_MAX) add
+``data.dtu_cams_dir=Cameras_1 data.depth_line=min_max``.
 
     python train.py --config configs/dtu.py --workdir runs/dtu \\
         data.root=/data/dtu_training data.train_list=lists/dtu/train.txt data.val_list=lists/dtu/val.txt
@@ -29,6 +32,7 @@ def get_config() -> ExperimentConfig:
         data=DataConfig(
             kind="dtu",
             root="data/dtu_training",
+            depth_line="min_interval",
             train_list="lists/dtu/train.txt",
             val_list="lists/dtu/val.txt",
             num_views=6,

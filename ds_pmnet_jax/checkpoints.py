@@ -14,6 +14,11 @@ Two layouts are read by :func:`load_variables`; :func:`save_variables` writes th
                                       any name under args.Composite) holding at least
                                       {"params", "batch_stats"} (and e.g. "opt_state", "step")
 
+An export may hold ``variables.npz`` instead of ``variables/`` (one array per ``/``-joined path,
+e.g. ``params/features/conv0/conv/kernel``): the form of the weights shipped in the package, and
+an optional ``eval_config.json`` (an ``EvalConfig``: the evaluation defaults it was measured
+with). ``pretrained:NAME`` names a shipped checkpoint (:func:`resolve`).
+
 For a workdir the latest committed step is loaded (or ``step=N``); numbered steps may also sit
 directly in WORKDIR (a CheckpointManager opened on the workdir itself), and ``model_config.json``
 may sit in the checkpoints folder instead. Only ``params`` and ``batch_stats`` are restored
@@ -34,10 +39,19 @@ import orbax.checkpoint as ocp
 
 from ds_pmnet_jax import config as config_lib
 
-__all__ = ["save_variables", "load_variables", "latest_step", "MODEL_CONFIG", "VARIABLES_DIR"]
+__all__ = ["save_variables", "load_variables", "latest_step", "merge_matching", "summarize_merge", "resolve",
+           "pretrained_names", "eval_defaults", "MODEL_CONFIG", "VARIABLES_DIR", "VARIABLES_NPZ", "EVAL_CONFIG",
+           "PATCHMATCHNET_TO_DS_PMNET"]
 
 MODEL_CONFIG = "model_config.json"
 VARIABLES_DIR = "variables"
+VARIABLES_NPZ = "variables.npz"
+EVAL_CONFIG = "eval_config.json"
+PRETRAINED_DIR = pathlib.Path(__file__).resolve().parent / "pretrained"
+# The official PatchmatchNet weights (MIT) are converted on first use from this file, or from
+# $DS_PMNET_PATCHMATCHNET_CKPT, into the user cache: the repository ships no copy of them.
+_OFFICIAL_PATCHMATCHNET = pathlib.Path(__file__).resolve().parents[2] / "shared" / "reference" / "patchmatchnet" / \
+    "model_000007.ckpt"
 _COLLECTIONS = ("params", "batch_stats")
 
 
@@ -45,7 +59,83 @@ def _as_numpy_tree(tree: Any) -> Any:
     return jax.tree_util.tree_map(lambda a: np.asarray(a), tree)
 
 
-def save_variables(path, variables: dict, model_config: Any, *, overwrite: bool = False) -> pathlib.Path:
+def pretrained_names() -> list[str]:
+    """The names ``pretrained:NAME`` accepts."""
+    shipped = sorted(d.name for d in PRETRAINED_DIR.iterdir() if (d / MODEL_CONFIG).is_file()) \
+        if PRETRAINED_DIR.is_dir() else []
+    return shipped + ["patchmatchnet"]
+
+
+def resolve(spec) -> pathlib.Path:
+    """The folder a checkpoint argument names: a path, or ``pretrained:NAME``.
+
+    ``pretrained:ds_pmnet`` and the other shipped names are folders of the package;
+    ``pretrained:patchmatchnet`` is the official PatchmatchNet (paper version, DTU), converted
+    once into ``$XDG_CACHE_HOME/ds_pmnet_jax/patchmatchnet`` (default ``~/.cache``) from
+    ``$DS_PMNET_PATCHMATCHNET_CKPT`` or, in a checkout, ``../shared/reference/patchmatchnet``.
+
+    Raises:
+      ValueError: an unknown name (listing the known ones), or no official file to convert.
+    """
+    spec = str(spec)
+    if not spec.startswith("pretrained:"):
+        return pathlib.Path(spec)
+    name = spec.split(":", 1)[1]
+    if name == "patchmatchnet":
+        import os
+
+        cache = pathlib.Path(os.environ.get("XDG_CACHE_HOME", pathlib.Path.home() / ".cache")) / "ds_pmnet_jax"
+        out = cache / "patchmatchnet"
+        if not (out / MODEL_CONFIG).is_file():
+            source = pathlib.Path(os.environ.get("DS_PMNET_PATCHMATCHNET_CKPT", _OFFICIAL_PATCHMATCHNET))
+            if not source.is_file():
+                raise ValueError(f"pretrained:patchmatchnet: {source} not found; set DS_PMNET_PATCHMATCHNET_CKPT to the "
+                                 "official model_000007.ckpt (github.com/FangjinhuaWang/PatchmatchNet, MIT)")
+            from ds_pmnet_jax import convert
+            from ds_pmnet_jax.evaluate import EvalConfig
+
+            print(f"pretrained:patchmatchnet: converting {source} into {out} (once)", flush=True)
+            result = convert.convert(source, out, overwrite=True)
+            # The official evaluation setting (eval.sh): 5 views, native size, the DTU fusion.
+            config_lib.save_json(EvalConfig(model=config_lib.load_json(out / MODEL_CONFIG), num_views=5,
+                                            fusion="dtu"), result["out"] / EVAL_CONFIG)
+        return out
+    folder = PRETRAINED_DIR / name
+    if not (folder / MODEL_CONFIG).is_file():
+        raise ValueError(f"{spec}: no such pretrained checkpoint; known: "
+                         f"{', '.join('pretrained:' + n for n in pretrained_names())}")
+    return folder
+
+
+def eval_defaults(path) -> Any | None:
+    """The ``EvalConfig`` an export carries (``eval_config.json``), or None."""
+    p = resolve(path) / EVAL_CONFIG
+    if not p.is_file():
+        return None
+    try:
+        return config_lib.load_json(p)
+    except (json.JSONDecodeError, KeyError, TypeError, AttributeError, ImportError, ValueError) as e:
+        raise ValueError(f"{p}: cannot read the evaluation defaults ({type(e).__name__}: {e})") from e
+
+
+def _npz_tree(path: pathlib.Path) -> dict:
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            flat = {k: f[k] for k in f.files}
+    except Exception as e:  # zipfile / numpy errors of a damaged archive
+        raise ValueError(f"{path}: cannot read the weights ({type(e).__name__}: {e})") from e
+    tree: dict = {name: {} for name in _COLLECTIONS}
+    for key, value in flat.items():
+        parts = key.split("/")
+        node = tree.setdefault(parts[0], {})
+        for part in parts[1:-1]:
+            node = node.setdefault(part, {})
+        node[parts[-1]] = value
+    return {name: tree[name] for name in _COLLECTIONS}
+
+
+def save_variables(path, variables: dict, model_config: Any, *, overwrite: bool = False, npz: bool = False,
+                   eval_config: Any = None) -> pathlib.Path:
     """Write ``{"params", "batch_stats"}`` and the model config in the export layout.
 
     Args:
@@ -53,6 +143,8 @@ def save_variables(path, variables: dict, model_config: Any, *, overwrite: bool 
       variables: Flax variables; only ``params`` and ``batch_stats`` (``{}`` when absent) are kept.
       model_config: a frozen config dataclass, stored with :func:`config.save_json`.
       overwrite: replace an existing export; otherwise an existing one raises.
+      npz: write ``variables.npz`` (one file, float32 arrays) instead of an Orbax ``variables/``.
+      eval_config: an optional ``EvalConfig`` stored as ``eval_config.json``.
 
     Returns:
       ``path`` as a ``pathlib.Path``.
@@ -62,11 +154,20 @@ def save_variables(path, variables: dict, model_config: Any, *, overwrite: bool 
         raise ValueError(f"{path}: model_config must be a config dataclass, got {type(model_config).__name__}")
     if "params" not in variables:
         raise ValueError(f"{path}: variables have no 'params' collection (keys {sorted(variables)})")
-    target = path / VARIABLES_DIR
+    target = path / (VARIABLES_NPZ if npz else VARIABLES_DIR)
     if target.exists() and not overwrite:
         raise ValueError(f"{path}: a checkpoint is already there (pass overwrite=True to replace it)")
     path.mkdir(parents=True, exist_ok=True)
     tree = {name: _as_numpy_tree(variables.get(name, {})) for name in _COLLECTIONS}
+    if eval_config is not None:
+        config_lib.save_json(eval_config, path / EVAL_CONFIG)
+    if npz:
+        flat = {"/".join(k): np.asarray(v, np.float32) for k, v in _flat(tree).items()}
+        tmp = path / (VARIABLES_NPZ + ".tmp.npz")
+        np.savez_compressed(tmp, **flat)
+        tmp.replace(target)
+        config_lib.save_json(model_config, path / MODEL_CONFIG)
+        return path
     checkpointer = ocp.StandardCheckpointer()
     checkpointer.save(target, tree, force=overwrite)
     checkpointer.wait_until_finished()
@@ -95,7 +196,11 @@ def latest_step(directory) -> int | None:
 
 
 def _locate(path: pathlib.Path, step: int | None) -> tuple[pathlib.Path, list[pathlib.Path], str]:
-    """``(PyTree item folder, folders to search for the model config, description)``."""
+    """``(PyTree item folder or .npz file, folders to search for the model config, description)``."""
+    if (path / VARIABLES_NPZ).is_file():
+        if step is not None:
+            raise ValueError(f"{path}: an exported checkpoint has no steps (got step={step})")
+        return path / VARIABLES_NPZ, [path], "export"
     if (path / VARIABLES_DIR).is_dir():  # an export (a damaged one fails in the restore)
         if step is not None:
             raise ValueError(f"{path}: an exported checkpoint has no steps (got step={step})")
@@ -155,7 +260,7 @@ def load_variables(path, *, step: int | None = None) -> tuple[dict, Any]:
     """Read a checkpoint in either layout of the module docstring.
 
     Args:
-      path: an export folder or a training workdir.
+      path: an export folder, a training workdir, or ``pretrained:NAME`` (:func:`resolve`).
       step: for a workdir, the step to load (default: the latest committed one).
 
     Returns:
@@ -165,13 +270,15 @@ def load_variables(path, *, step: int | None = None) -> tuple[dict, Any]:
     Raises:
       ValueError: naming the path, when it is missing, not a checkpoint, or unreadable.
     """
-    path = pathlib.Path(path).absolute()
+    path = resolve(path).absolute()
     if not path.exists():
         raise ValueError(f"{path}: no such checkpoint")
     if not path.is_dir():
         raise ValueError(f"{path}: a checkpoint is a folder, this is a file")
     item, config_folders, what = _locate(path, step)
     model_config = _read_model_config(config_folders)
+    if item.suffix == ".npz":
+        return _npz_tree(item), model_config
     checkpointer = ocp.PyTreeCheckpointer()
     try:
         item_metadata = checkpointer.metadata(item).item_metadata
@@ -191,3 +298,86 @@ def load_variables(path, *, step: int | None = None) -> tuple[dict, Any]:
     if not jax.tree_util.tree_leaves(variables["params"]):
         raise ValueError(f"{item}: the checkpoint holds no parameters")
     return variables, model_config
+
+
+# The top-level modules of the PatchmatchNet port that DS-PMNet has under another name: its
+# FeatureNet is DS-PMNet's pyramid with three outputs (the same layer names, conv0..conv10,
+# inner1..2, output1..3), so a DTU-trained PatchmatchNet warm-starts DS-PMNet's features.
+PATCHMATCHNET_TO_DS_PMNET = {"feature": "features"}
+
+
+def _flat(tree: dict) -> dict[tuple[str, ...], Any]:
+    out = {}
+    for path, leaf in jax.tree_util.tree_leaves_with_path(tree):
+        out[tuple(str(getattr(k, "key", k)) for k in path)] = leaf
+    return out
+
+
+def merge_matching(target: dict, source: dict, renames: dict[str, str] | None = None) -> tuple[dict, dict]:
+    """Copy into ``target`` every leaf of ``source`` whose path and shape match (a warm start
+    from another model).
+
+    Args:
+      target: ``{"params": ..., "batch_stats": ...}`` of the model being started (any arrays).
+      source: the same collections from a checkpoint (numpy arrays).
+      renames: top-level module names of ``source`` -> their name in ``target``
+        (e.g. :data:`PATCHMATCHNET_TO_DS_PMNET`).
+
+    Returns:
+      ``(merged, report)``: ``merged`` has ``target``'s structure, with the matching leaves taken
+      from ``source`` (cast to the target dtype); ``report`` holds the sorted ``"/"``-joined paths
+      ``loaded``, ``shape_mismatch`` (``(path, source shape, target shape)``), ``not_in_source``
+      (target leaves left as they were) and ``unused`` (source leaves with no place in target).
+    """
+    renames = renames or {}
+    src = {}
+    for path, leaf in _flat(source).items():
+        if len(path) > 1 and path[1] in renames:
+            path = (path[0], renames[path[1]]) + path[2:]
+        src[path] = leaf
+    report = {"loaded": [], "shape_mismatch": [], "not_in_source": [], "unused": []}
+    used = set()
+
+    def take(path, leaf):
+        key = tuple(str(getattr(k, "key", k)) for k in path)
+        name = "/".join(key)
+        if key not in src:
+            report["not_in_source"].append(name)
+            return leaf
+        used.add(key)
+        if tuple(np.shape(src[key])) != tuple(leaf.shape):
+            report["shape_mismatch"].append((name, tuple(np.shape(src[key])), tuple(leaf.shape)))
+            return leaf
+        report["loaded"].append(name)
+        return np.asarray(src[key], dtype=np.dtype(leaf.dtype))
+
+    merged = jax.tree_util.tree_map_with_path(take, dict(target))
+    report["unused"] = ["/".join(k) for k in src if k not in used]
+    for k in report:
+        report[k] = sorted(report[k])
+    return merged, report
+
+
+def summarize_merge(report: dict, max_names: int = 12) -> str:
+    """A few lines for a person: how many leaves loaded, by top-level module, and what did not."""
+    def by_module(names):
+        counts: dict[str, int] = {}
+        for n in names:
+            parts = n.split("/")
+            mod = "/".join(parts[:2])
+            counts[mod] = counts.get(mod, 0) + 1
+        return ", ".join(f"{m} ({c})" for m, c in sorted(counts.items())) or "none"
+
+    def listing(names):
+        names = [n if isinstance(n, str) else f"{n[0]} {n[1]} -> {n[2]}" for n in names]
+        more = f" ... and {len(names) - max_names} more" if len(names) > max_names else ""
+        return "; ".join(names[:max_names]) + more
+
+    lines = [f"loaded {len(report['loaded'])} arrays: {by_module(report['loaded'])}"]
+    if report["shape_mismatch"]:
+        lines.append(f"not loaded, shape differs ({len(report['shape_mismatch'])}): {listing(report['shape_mismatch'])}")
+    lines.append(f"kept as initialised ({len(report['not_in_source'])}): {by_module(report['not_in_source'])}")
+    if report["unused"]:
+        lines.append(f"in the checkpoint but not in the model ({len(report['unused'])}): {by_module(report['unused'])}")
+    return "\n".join(lines)
+

@@ -57,6 +57,9 @@ def _coerce(value: Any, current: Any, where: str) -> Any:
         if current and len(value) == len(current):
             return tuple(_coerce(v, c, f"{where}[{i}]") for i, (v, c) in enumerate(zip(value, current)))
         return tuple(value)
+    if isinstance(current, tuple):  # a scalar where a tuple is expected: say which, with an example
+        example = f", e.g. {current}" if current else ", e.g. (5,) or ()"
+        raise ValueError(f"{where}: expected a tuple{example}, got {value!r}")
     if isinstance(current, (int, float, str)) and not isinstance(value, type(current)):
         raise ValueError(f"{where}: expected {type(current).__name__}, got {value!r}")
     return value

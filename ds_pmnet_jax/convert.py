@@ -36,6 +36,7 @@ import numpy as np
 from ds_pmnet_jax import checkpoints
 from ds_pmnet_jax import config as config_lib
 from ds_pmnet_jax.models.patchmatchnet import PatchmatchNetConfig, params_from_state_dict
+from ds_pmnet_jax.data import io
 from ds_pmnet_jax.torch_ckpt import load_state_dict
 
 __all__ = ["read_state_dict", "model_config_from", "convert", "count_parameters", "main"]
@@ -106,6 +107,7 @@ def main(argv=None) -> int:
     parser.add_argument("overrides", nargs="*", help="config overrides, dotted.path=value")
     args = parser.parse_args(argv)
     try:
+        io.check_output_folder(args.out, "output folder")
         if args.config is not None:
             model_config = model_config_from(config_lib.load_config(args.config, args.overrides))
         else:

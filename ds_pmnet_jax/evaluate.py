@@ -11,20 +11,29 @@ Usage (the top-level ``evaluate.py`` calls :func:`main`)::
 Per scene, into ``OUT/<scene>/``: :func:`ds_pmnet_jax.inference.infer_scene` for every view
 (resumable: views already done are not run again), then fusion with the config's preset
 (``fused.ply``), then depth metrics where ``depth_gt/`` exists (``metrics.json``, per view and
-pooled over the scene's valid pixels), and ``report.json`` (failures, notes, timings). Then
+pooled over the scene's valid pixels), and ``report.json`` (failures, notes, timings, the
+scene's summary row and the fingerprint of the config and weights that made it). Then
 ``OUT/summary.csv`` and ``OUT/summary.md``, one row per scene and a mean row, and
-``OUT/eval_config.json`` (the resolved config). Failures are listed at the end; the exit status
-is non-zero only when no scene produced any depth map.
+``OUT/eval_config.json`` (the resolved config). The summary covers this run's scenes and every
+scene evaluated into ``OUT`` before with the same fingerprint (a rerun replaces a scene's row;
+scenes made with another config or other weights are left out and named). Scene folders must
+have distinct names (their outputs go to ``OUT/<name>``): a clash stops the run before anything
+is computed (exit status 2). Failures are listed at the end; the exit status is non-zero only
+when no scene produced any depth map.
 
 The model config comes from the checkpoint's ``model_config.json`` with ``--checkpoint`` (the
 config file's ``model`` section is replaced by it), from the config file with ``--init random``;
-``model.*`` overrides apply to whichever is used.
+``model.*`` overrides apply to whichever is used. A shipped checkpoint (``--checkpoint
+pretrained:ds_pmnet``) carries its evaluation defaults, so ``--config`` may be left out::
+
+    python evaluate.py --checkpoint pretrained:ds_pmnet --scene SCENE --out OUT
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import pathlib
 import sys
@@ -34,12 +43,12 @@ from typing import Any
 import jax
 import numpy as np
 
-from ds_pmnet_jax import checkpoints, fusion, inference, metrics, torch_rng
+from ds_pmnet_jax import checkpoints, fusion, inference, metrics, quiet, torch_rng
 from ds_pmnet_jax import config as config_lib
 from ds_pmnet_jax.data import io, layouts
 from ds_pmnet_jax.models.patchmatchnet import PatchmatchNetConfig
 
-__all__ = ["EvalConfig", "fusion_config", "evaluate_scene", "run", "main"]
+__all__ = ["EvalConfig", "fusion_config", "results_fingerprint", "evaluate_scene", "run", "main"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,6 +70,10 @@ class EvalConfig:
       error_max: full scale of the error pictures, depth units (None: 2 % of the depth range).
       skip_existing: resume (do not rerun views whose outputs exist).
       cams_dir, images_dir, num_depth: scene layout (as for ``TestFolderDataset``).
+      depth_line: how the scenes' two-number cam depth lines are read: ``"auto"`` (``DEPTH_MIN
+        DEPTH_MAX``; a second number not above the first is an error naming the file and both
+        readings), ``"min_max"`` or ``"min_interval"`` (``DEPTH_MIN DEPTH_INTERVAL`` with
+        ``num_depth`` planes, MVSNet's ``425 2.5``).
       views: reference view ids to process and fuse (empty: every view of ``pair.txt``); the
         sources of a chosen view come from the whole scene.
       draws: where PatchmatchNet's initial uniform draw comes from: ``"jax"`` (``fold_in(key(seed),
@@ -87,6 +100,7 @@ class EvalConfig:
     cams_dir: str = "cams"
     images_dir: str = "images"
     num_depth: int = 192
+    depth_line: str = "auto"
     views: tuple = ()
     draws: str = "jax"
     draw_seed: int = 0
@@ -98,6 +112,7 @@ class EvalConfig:
         if (self.height is None) != (self.width is None):
             raise ValueError("EvalConfig: give both height and width, or neither")
         fusion_config(self)  # validates the preset name
+        io.check_depth_line(self.depth_line, "EvalConfig.depth_line")
         if self.draws not in ("jax", "official_eval"):
             raise ValueError(f"EvalConfig.draws must be 'jax' or 'official_eval', got {self.draws!r}")
         if self.draws == "official_eval" and not isinstance(self.model, PatchmatchNetConfig):
@@ -118,6 +133,40 @@ def _failure_dict(f: inference.ViewFailure) -> dict:
     return dataclasses.asdict(f)
 
 
+def _plain(value):
+    """numpy scalars as Python ones (JSON would turn a numpy int into a float)."""
+    if isinstance(value, np.bool_):
+        return bool(value)
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.floating):
+        return float(value)
+    return value
+
+
+# EvalConfig fields that change no number of a scene's summary row (pictures, resuming): a run
+# that differs from an earlier one only in them still extends the earlier run's summary.
+_ROW_NEUTRAL_FIELDS = ("pictures", "error_max", "skip_existing")
+
+
+def results_fingerprint(cfg: EvalConfig, variables) -> str:
+    """SHA-256 (hex) of what a scene's summary row depends on besides the scene itself.
+
+    That is the resolved config less ``pictures``, ``error_max`` and ``skip_existing``, and the
+    weights: every leaf's tree path, dtype, shape and bytes. Two runs with equal fingerprints make
+    comparable rows, so a summary may hold rows of both.
+    """
+    conf = config_lib.to_dict(cfg)
+    for name in _ROW_NEUTRAL_FIELDS:
+        conf.pop(name)
+    digest = hashlib.sha256(json.dumps(conf, sort_keys=True, default=repr).encode())
+    for path, leaf in jax.tree_util.tree_flatten_with_path(variables)[0]:
+        a = np.ascontiguousarray(np.asarray(leaf))
+        digest.update(f"{jax.tree_util.keystr(path)}|{a.dtype.str}|{a.shape}".encode())
+        digest.update(a.tobytes())
+    return digest.hexdigest()
+
+
 def _read_outputs(out_dir: pathlib.Path, view_ids, use_mask: bool, report: inference.SceneReport):
     """Depth, confidence, image, camera (and mask) of the done views, read back from disk."""
     depths, confidences, images, cams, masks = {}, {}, {}, {}, {}
@@ -127,7 +176,7 @@ def _read_outputs(out_dir: pathlib.Path, view_ids, use_mask: bool, report: infer
             depths[vid] = io.read_pfm(paths["depth"])
             confidences[vid] = io.read_pfm(paths["confidence"])
             images[vid] = io.read_image(paths["image"])
-            cam = io.read_cam(paths["cam"])
+            cam = io.read_cam(paths["cam"], convention="min_max")  # our own output: always MIN MAX
             cams[vid] = (cam.intrinsic, cam.extrinsic)
             if use_mask and paths["mask"].is_file():
                 masks[vid] = io.read_image(paths["mask"])[:, :, 0] > 127
@@ -148,7 +197,9 @@ def _depth_metrics(cfg: EvalConfig, reader: inference.SceneReader, out_dir: path
         try:
             gt = reader.depth_gt(vid)
             pred = io.read_pfm(inference.view_output_paths(out_dir, vid)["depth"])
-            cam = io.read_cam(inference.view_output_paths(out_dir, vid)["cam"])
+            # The cam beside the depth map is written by inference as DEPTH_MIN DEPTH_MAX, whatever
+            # form the scene's own cams take (cfg.depth_line applies to those, not to this).
+            cam = io.read_cam(inference.view_output_paths(out_dir, vid)["cam"], convention="min_max")
         except inference.ViewError as e:
             if not any(f.view_id == vid and f.stage == "ground truth" for f in report.failures):
                 report.failures.append(inference.ViewFailure(vid, "ground truth", e.file, e.message))
@@ -174,8 +225,12 @@ def _depth_metrics(cfg: EvalConfig, reader: inference.SceneReader, out_dir: path
 
 
 def evaluate_scene(cfg: EvalConfig, predict: inference.Predictor, variables, scene_dir, out_dir, *,
-                   key: jax.Array, progress: bool = True, log=print) -> dict:
+                   key: jax.Array, progress: bool = True, log=print, fingerprint: str | None = None) -> dict:
     """Inference, fusion and metrics of one scene (see the module docstring).
+
+    Args:
+      fingerprint: :func:`results_fingerprint` of ``(cfg, variables)``, stored in ``report.json``
+        with the summary row (computed here when None).
 
     Returns:
       ``{"row": summary row, "report": SceneReport, "cloud": FusedCloud or None,
@@ -187,7 +242,7 @@ def evaluate_scene(cfg: EvalConfig, predict: inference.Predictor, variables, sce
     out_dir = pathlib.Path(out_dir)
     reader = inference.SceneReader(scene_dir, num_views=cfg.num_views, height=cfg.height, width=cfg.width,
                                    cams_dir=cfg.cams_dir, images_dir=cfg.images_dir, num_depth=cfg.num_depth,
-                                   views=cfg.views)
+                                   views=cfg.views, depth_line=cfg.depth_line)
     draws = torch_rng.OfficialEvalDraws(cfg.draw_seed, cfg.draw_offset) if cfg.draws == "official_eval" else None
     start = time.perf_counter()
     report = inference.infer_scene(predict, variables, reader, num_views=None, height=None, width=None, key=key,
@@ -232,8 +287,12 @@ def evaluate_scene(cfg: EvalConfig, predict: inference.Predictor, variables, sce
            "points": len(cloud) if cloud is not None else None, "fusion_s": fusion_s}
     if scene_metrics is not None:
         row.update(scene_metrics["pooled"])
+    row = {k: _plain(v) for k, v in row.items()}  # ints stay ints when read back for a later summary
+    if fingerprint is None:
+        fingerprint = results_fingerprint(cfg, variables)
     (out_dir / "report.json").write_text(json.dumps({
-        "scene": reader.name, "inferred": report.inferred, "skipped": report.skipped,
+        "scene": reader.name, "scene_dir": str(reader.scene_dir.resolve()), "fingerprint": fingerprint,
+        "row": row, "inferred": report.inferred, "skipped": report.skipped,
         "failures": [_failure_dict(f) for f in report.failures], "notes": report.notes,
         "seconds": {str(k): v for k, v in report.seconds.items()},
         "forward_seconds": {str(k): v for k, v in report.forward_seconds.items()},
@@ -243,59 +302,123 @@ def evaluate_scene(cfg: EvalConfig, predict: inference.Predictor, variables, sce
     return {"row": row, "report": report, "cloud": cloud, "metrics": scene_metrics}
 
 
+def _check_scene_names(scene_dirs) -> None:
+    """Raise ``ValueError`` unless every scene folder has its own usable name.
+
+    A scene's outputs go to ``OUT/<folder name>``: a second scene of the same name would reuse
+    the first one's maps and cams and overwrite its ``fused.ply`` and ``metrics.json``.
+    """
+    seen: dict[str, pathlib.Path] = {}
+    for d in map(pathlib.Path, scene_dirs):
+        if d.name in ("", ".", ".."):
+            raise ValueError(f"scene folder {str(d)!r} has no name of its own to name its outputs by; "
+                             "give its path from the parent folder (e.g. ../scan24)")
+        if d.name in seen:
+            first = seen[d.name]
+            what = (f"scene folder {d} is given twice" if first.resolve() == d.resolve() else
+                    f"scene folders {first} and {d} have the same name {d.name!r}")
+            raise ValueError(f"{what}; outputs go to OUT/<folder name>, so the scene names of one run must "
+                             "be unique (evaluate one of them into another --out, or rename a folder)")
+        seen[d.name] = d
+
+
 def _scene_dirs(args) -> list[pathlib.Path]:
     if args.scene:
-        return [pathlib.Path(s) for s in args.scene]
-    root = pathlib.Path(args.root)
-    if not root.is_dir():
-        raise ValueError(f"{root}: not a folder")
-    if args.scenes is None:
-        dirs = sorted(d for d in root.iterdir() if (d / "pair.txt").is_file())
-        if not dirs:
-            raise ValueError(f"{root}: no scene folder (with a pair.txt) found")
-        return dirs
-    names = layouts.read_list_file(args.scenes) if pathlib.Path(args.scenes).is_file() else \
-        [n for n in args.scenes.split(",") if n]
-    if not names:
-        raise ValueError("--scenes names no scene")
-    return [root / n for n in names]
+        dirs = [pathlib.Path(s) for s in args.scene]
+    else:
+        root = pathlib.Path(args.root)
+        if not root.is_dir():
+            raise ValueError(f"{root}: not a folder")
+        if args.scenes is None:
+            dirs = sorted(d for d in root.iterdir() if (d / "pair.txt").is_file())
+            if not dirs:
+                raise ValueError(f"{root}: no scene folder (with a pair.txt) found")
+        else:
+            names = layouts.read_list_file(args.scenes) if pathlib.Path(args.scenes).is_file() else \
+                [n for n in args.scenes.split(",") if n]
+            if not names:
+                raise ValueError("--scenes names no scene")
+            dirs = [root / n for n in names]
+    _check_scene_names(dirs)
+    return dirs
+
+
+def _earlier_rows(out: pathlib.Path, fingerprint: str, skip) -> tuple[list[dict], list[str]]:
+    """Rows of the scenes evaluated into ``out`` before, read back from ``OUT/<name>/report.json``.
+
+    Returns:
+      ``(rows, stale)``: the rows, by scene name, of every sub-folder not in ``skip`` whose report
+      carries ``fingerprint``; and the names of those whose report does not (another config or
+      other weights, an older report without a row, or an unreadable one).
+    """
+    rows, stale = [], []
+    for d in sorted(p for p in out.iterdir() if p.is_dir() and p.name not in skip):
+        path = d / "report.json"
+        if not path.is_file():
+            continue
+        try:
+            report = json.loads(path.read_text())
+        except (OSError, ValueError):
+            report = None
+        row = report.get("row") if isinstance(report, dict) else None
+        if isinstance(row, dict) and row.get("scene") == d.name and report.get("fingerprint") == fingerprint:
+            rows.append(row)
+        else:
+            stale.append(d.name)
+    return rows, stale
 
 
 def run(cfg: EvalConfig, variables, scene_dirs, out, *, progress: bool = True, log=print) -> dict:
-    """Evaluate every scene into ``out``; returns ``{"rows", "results", "errors"}``.
+    """Evaluate every scene into ``out``; returns ``{"rows", "results", "errors", "stale"}``.
 
-    A scene that cannot be opened at all is listed in ``errors`` (``(scene_dir, message)``).
+    ``rows`` are the summary's: this run's scenes in order, then those evaluated into ``out``
+    before with the same :func:`results_fingerprint`, by name (a scene of this run replaces its
+    old row). ``stale`` names the earlier scenes left out (another fingerprint). A scene that
+    cannot be opened at all is listed in ``errors`` (``(scene_dir, message)``).
+
+    Raises:
+      ValueError: two scene folders with the same name (before anything is written or compiled).
     """
+    scene_dirs = [pathlib.Path(d) for d in scene_dirs]
+    _check_scene_names(scene_dirs)
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     config_lib.save_json(cfg, out / "eval_config.json")
+    fingerprint = results_fingerprint(cfg, variables)
     predict = inference.make_predict_fn(cfg.model)
     key = jax.random.key(cfg.seed)
     rows, results, errors = [], {}, []
     for scene_dir in scene_dirs:
-        scene_dir = pathlib.Path(scene_dir)
         try:
             result = evaluate_scene(cfg, predict, variables, scene_dir, out / scene_dir.name, key=key,
-                                    progress=progress, log=log)
+                                    progress=progress, log=log, fingerprint=fingerprint)
         except ValueError as e:
             errors.append((str(scene_dir), str(e)))
             log(f"{scene_dir.name}: FAILED ({e})")
             continue
         rows.append(result["row"])
         results[scene_dir.name] = result
+    earlier, stale = _earlier_rows(out, fingerprint, skip=set(results))
+    if stale:
+        log(f"summary: left out {', '.join(stale)} (evaluated into {out} with another config or other weights, "
+            "or by a version whose report.json has no row; rerun them like this run to include them)")
+    rows += earlier
     if rows:
         keys = list(dict.fromkeys(k for r in rows for k in r))
         csv_path, md_path = metrics.write_summary(rows, out, keys)
-        log(f"summary: {csv_path}, {md_path}")
+        before = f" (with {len(earlier)} scene(s) evaluated before)" if earlier else ""
+        log(f"summary: {csv_path}, {md_path}{before}")
         log(md_path.read_text())
-    return {"rows": rows, "results": results, "errors": errors}
+    return {"rows": rows, "results": results, "errors": errors, "stale": stale}
 
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="evaluate.py", description=__doc__.split("\n")[0])
-    p.add_argument("--config", required=True, help="config file whose get_config() returns an EvalConfig")
+    p.add_argument("--config", help="config file whose get_config() returns an EvalConfig (default: the "
+                                    "evaluation defaults a shipped checkpoint carries)")
     weights = p.add_mutually_exclusive_group(required=True)
-    weights.add_argument("--checkpoint", help="an export (convert.py) or a training workdir")
+    weights.add_argument("--checkpoint", help="an export (convert.py), a training workdir, or pretrained:NAME "
+                                              "(ds_pmnet, patchmatchnet)")
     weights.add_argument("--init", choices=["random"], help="random weights (seeded by the config's seed)")
     p.add_argument("--step", type=int, default=None, help="workdir step to load (default: the latest)")
     where = p.add_mutually_exclusive_group(required=True)
@@ -314,11 +437,20 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
+    quiet.silence_unactionable_warnings()
     if args.scenes is not None and args.root is None:
         print("error: --scenes needs --root", file=sys.stderr)
         return 2
     try:
-        cfg = config_lib.load_config(args.config)
+        io.check_output_folder(args.out, "--out")
+        scene_dirs = _scene_dirs(args)  # first: a name clash must stop the run before any loading
+        if args.config is None:
+            cfg = checkpoints.eval_defaults(args.checkpoint) if args.checkpoint is not None else None
+            if cfg is None:
+                raise ValueError("--config is required unless --checkpoint carries evaluation defaults "
+                                 f"(pretrained:NAME; known: {', '.join(checkpoints.pretrained_names())})")
+        else:
+            cfg = config_lib.load_config(args.config)
         if not isinstance(cfg, EvalConfig):
             raise ValueError(f"{args.config}: get_config() must return an EvalConfig, got {type(cfg).__name__}")
         if args.checkpoint is not None:
@@ -337,12 +469,18 @@ def main(argv=None) -> int:
         cfg = dataclasses.replace(cfg, **cli)
         if args.init == "random":
             variables = inference.init_variables(cfg.model, jax.random.key(cfg.seed))
-        scene_dirs = _scene_dirs(args)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     start = time.perf_counter()
-    result = run(cfg, variables, scene_dirs, args.out, progress=not args.no_progress)
+    try:
+        result = run(cfg, variables, scene_dirs, args.out, progress=not args.no_progress)
+    except KeyboardInterrupt:
+        # Every view's files are written atomically, so what is on disk is whole and a rerun skips it.
+        done = sum(1 for d in scene_dirs for _ in (pathlib.Path(args.out) / d.name / "depth_est").glob("*.pfm"))
+        print(f"\ninterrupted: {done} depth maps on disk in {args.out}; run the same command again to resume",
+              file=sys.stderr)
+        return 130
     failures = [(name, f) for name, r in result["results"].items() for f in r["report"].failures]
     if failures or result["errors"]:
         print(f"\n{len(failures) + len(result['errors'])} problem(s):")

@@ -44,6 +44,11 @@ class SyntheticConfig:
         training scene.
       height, width: rendered size (multiples of 8).
       num_views: cameras rendered per scene (at least ``DataConfig.num_views``).
+      fov_x_deg, camera_distance, view_spacing_deg: the rig (``data.synthetic.SceneConfig``);
+        with the image size they set how many pixels a reference pixel's epipolar segment
+        spans over the depth range (``geometry.epipolar_segment_lengths``).
+      exposure_jitter, noise_std, supersample: per-view exposure change, image noise and
+        anti-aliasing rays (``SceneConfig``).
     """
 
     num_train_scenes: int = 24
@@ -52,6 +57,21 @@ class SyntheticConfig:
     height: int = 128
     width: int = 160
     num_views: int = 5
+    fov_x_deg: float = 50.0
+    camera_distance: float = 4.0
+    view_spacing_deg: float = 5.0
+    exposure_jitter: float = 0.0
+    noise_std: float = 0.0
+    supersample: int = 2
+
+    def scene_config(self):
+        """The generator's ``SceneConfig`` (the per-scene seed is set by ``make_dataset``)."""
+        from ds_pmnet_jax.data.synthetic import SceneConfig
+
+        return SceneConfig(height=self.height, width=self.width, num_views=self.num_views, fov_x_deg=self.fov_x_deg,
+                           camera_distance=self.camera_distance, view_spacing_deg=self.view_spacing_deg,
+                           exposure_jitter=self.exposure_jitter, noise_std=self.noise_std,
+                           supersample=self.supersample)
 
     def __post_init__(self):
         if self.num_train_scenes < 1 or self.num_val_scenes < 0:
@@ -75,6 +95,9 @@ class DataConfig:
         train list means every scene folder under ``root``; an empty ``val_list`` means no
         validation (except for synthetic data, which has its own validation scenes).
       val_root: root of the validation scenes when they live elsewhere ("" = ``root``).
+      train_view_ids, val_view_ids: ``folder`` only: the view ids of the training and of the
+        validation samples (``"0-59"``, ``"65-83"``; references and sources both, see
+        ``layouts.TestFolderDataset``); "" = every view. A ``val_view_ids`` turns validation on.
       num_views: V, reference included.
       height, width: resize every view to this size (None: the native size, cropped to a
         multiple of 8).
@@ -84,6 +107,11 @@ class DataConfig:
       light_idx, val_light_idx: DTU lighting of the training / validation samples, 0..6 or
         ``"all"`` (seven samples per view).
       dtu_cams_dir, dtu_depth_source: ``DTUTrainDataset`` options.
+      depth_line: how a two-number cam depth line is read, for every data set built (the layouts'
+        ``depth_line``, ``io.read_cam``'s ``convention``): ``"auto"`` (``DEPTH_MIN DEPTH_MAX``; a
+        second number not above the first stops with an error naming the file and both readings),
+        ``"min_max"``, or ``"min_interval"`` (``DEPTH_MIN DEPTH_INTERVAL``, e.g. MVSNet's DTU
+        ``Cameras``: ``425 2.5``). 3- and 4-number lines read the same under ``auto``.
       blendedmvs_masked: read BlendedMVS's ``*_masked.jpg`` images.
       use_object_mask: AND the layout's object mask (DTU ``depth_visual``) into the loss mask.
       num_workers: loader threads per batch; prefetch: batches prepared ahead.
@@ -95,6 +123,8 @@ class DataConfig:
     train_list: str = ""
     val_list: str = ""
     val_root: str = ""
+    train_view_ids: str = ""
+    val_view_ids: str = ""
     num_views: int = 3
     height: Any = None
     width: Any = None
@@ -104,6 +134,7 @@ class DataConfig:
     val_light_idx: Any = 3
     dtu_cams_dir: str = "Cameras"
     dtu_depth_source: str = "auto"
+    depth_line: str = "auto"
     blendedmvs_masked: bool = False
     use_object_mask: bool = True
     num_workers: int = 2
@@ -115,6 +146,9 @@ class DataConfig:
             raise ValueError(f"DataConfig.kind must be one of {DATA_KINDS}, got {self.kind!r}")
         if self.num_views < 2:
             raise ValueError(f"DataConfig.num_views must be >= 2 (a reference and a source), got {self.num_views}")
+        depth_lines = ("auto", "min_max", "min_interval")  # io.DEPTH_LINE_CONVENTIONS (no cv2 import here)
+        if self.depth_line not in depth_lines:
+            raise ValueError(f"DataConfig.depth_line must be one of {depth_lines}, got {self.depth_line!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -158,10 +192,27 @@ class OptimConfig:
 
 @dataclasses.dataclass(frozen=True)
 class LossConfig:
-    """``L = lambda_depth L_depth + lambda_nll L_NLL`` (DESIGN.md §7); sigma1 is the model's."""
+    """``L = lambda_depth L_depth + lambda_nll L_NLL`` (DESIGN.md §7); sigma1 is the model's.
+
+    Attributes:
+      lambda_depth, lambda_nll: the weights.
+      depth_units: the unit of ``L_depth``'s errors (``ds_pmnet_jax.losses``): ``"range"``
+        (``(d_max - d_min) / depth_range_reference`` per sample, so the loss does not depend on
+        the data's depth unit) or ``"dataset"`` (the data's unit, the paper as printed).
+      depth_range_reference: how many ``L_depth`` units one sample's depth range holds; 477.5
+        is DTU's training range in mm, so that DTU in mm keeps the paper's figures.
+    """
 
     lambda_depth: float = 1.0
     lambda_nll: float = 1.0
+    depth_units: str = "range"
+    depth_range_reference: float = 477.5
+
+    def __post_init__(self):
+        if self.depth_units not in ("range", "dataset"):
+            raise ValueError(f"LossConfig.depth_units must be 'range' or 'dataset', got {self.depth_units!r}")
+        if not self.depth_range_reference > 0:
+            raise ValueError(f"LossConfig.depth_range_reference must be > 0, got {self.depth_range_reference}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -234,6 +285,10 @@ class TrainConfig:
         run (fine-tuning). Ignored when the workdir already has a checkpoint (resume wins).
       compilation_cache_dir: a persistent JAX compilation cache folder ("" = none), so a
         restarted run does not compile again.
+      init_modules: load only these top-level modules of ``init_from`` (e.g. ``("feature",)``
+        to start the PatchmatchNet port from the official feature trunk alone, as DS-PMNet is);
+        empty: everything (exactly, for a checkpoint of the same model; what matches by path and
+        shape, for another model).
     """
 
     num_steps: int = 0
@@ -241,6 +296,7 @@ class TrainConfig:
     progress: bool = True
     init_from: str = ""
     compilation_cache_dir: str = ""
+    init_modules: tuple = ()
 
 
 @dataclasses.dataclass(frozen=True)

@@ -248,6 +248,33 @@ def hypothesis_homography(K_ref: Array, E_ref: Array, K_src: Array, E_src: Array
     return M, b
 
 
+def epipolar_segment_lengths(K_ref: Array, E_ref: Array, K_src: Array, E_src: Array, depth_range, pixels: Array,
+                             *, xnp=None) -> Array:
+    """Length in source pixels of the epipolar segment that reference ``pixels`` sweep over
+    ``depth_range``: the distance between their projections at ``d_min`` and at ``d_max``.
+
+    It is the search range a plane sweep or PatchMatch covers in the source view; divided by
+    the number of hypotheses it is the pixel spacing of the hypotheses. Pass ``K`` of the level
+    of interest (``intrinsics_at_level``) to measure it there.
+
+    Args:
+      K_ref, K_src: ``[3, 3]``; E_ref, E_src: ``[4, 4]`` world->camera.
+      depth_range: ``(d_min, d_max)``, camera-z depth of the reference.
+      pixels: ``[..., 2]`` reference pixels ``(x, y)``.
+
+    Returns:
+      ``[...]`` lengths in source pixels of the level of ``K_src``.
+    """
+    xnp = get_xnp(K_ref, E_ref, K_src, E_src, pixels, xnp=xnp)
+    M, b = hypothesis_homography(K_ref, E_ref, K_src, E_src, xnp=xnp)
+    homog = xnp.concatenate([pixels, xnp.ones_like(pixels[..., :1])], axis=-1)
+    ends = []
+    for depth in depth_range:
+        h = xnp.einsum("ij,...j->...i", M, homog) * depth + b
+        ends.append(h[..., :2] / h[..., 2:3])
+    return xnp.linalg.norm(ends[1] - ends[0], axis=-1)
+
+
 def reproject_hypotheses(
     depth: Array, K_ref: Array, E_ref: Array, K_src: Array, E_src: Array, *, min_z: float = 1e-3, xnp=None
 ) -> tuple[Array, Array]:

@@ -81,7 +81,7 @@ def _predict_patchmatchnet(variables, images, K, E, depth_range, key, *, model_c
 @functools.partial(jax.jit, static_argnames=("model_config",))
 def _predict_ds_pmnet(variables, images, K, E, depth_range, key, *, model_config):
     out = DSPMNet(model_config).apply(variables, images, K, E, depth_range, key=key)
-    return {k: out[k] for k in ("depth", "confidence", "uncertainty", "flow")}
+    return {k: out[k] for k in ("depth", "confidence", "uncertainty", "flow", "mixture_confidence")}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -93,7 +93,8 @@ class Predictor:
     takes its initial uniform draw ``[B, 48, H/8, W/8]`` in place of the key). The dict always holds
     ``depth [B, H, W]`` (camera z, units of ``depth_range``) and ``confidence [B, H, W]``; the
     names in ``outputs`` beyond those may add ``uncertainty [B, H, W]`` and ``flow [B, M, h, w,
-    2]`` (plane flow in pixels of its level).
+    2]`` (plane flow in pixels of its level). DS-PMNet's dict also holds ``mixture_confidence
+    [B, H, W]``, the predicted ``P(|z - mu| < R2)`` at the finest level (not written to disk).
     """
 
     model_config: Any
@@ -205,15 +206,19 @@ class SceneReader:
       num_views: V, reference included.
       height, width: resize every view to this size (multiples of 8), or None to keep the size
         and centre-crop to a multiple of 8 (TestFolderDataset's rules).
-      cams_dir, images_dir, num_depth, half_pixel: as for TestFolderDataset.
+      cams_dir, images_dir, num_depth, half_pixel, depth_line: as for TestFolderDataset
+        (``depth_line``: the two-number cam depth line's reading, ``"auto"``, ``"min_max"`` or
+        ``"min_interval"``).
 
     Raises:
-      ValueError: no such folder, or an unreadable ``pair.txt`` (the whole scene is unusable).
+      ValueError: no such folder, an unreadable ``pair.txt`` (the whole scene is unusable), or an
+        unknown ``depth_line``.
     """
 
     def __init__(self, scene_dir, *, num_views: int, height: int | None = None, width: int | None = None,
                  cams_dir: str = "cams", images_dir: str = "images", num_depth: int = 192,
-                 half_pixel: bool = False, multiple: int = 8, views=None):
+                 half_pixel: bool = False, multiple: int = 8, views=None, depth_line: str = "auto"):
+        self.depth_line = io.check_depth_line(depth_line)
         self.scene_dir = pathlib.Path(scene_dir)
         if not self.scene_dir.is_dir():
             raise ValueError(f"{self.scene_dir}: not a folder")
@@ -267,7 +272,7 @@ class SceneReader:
             cam_path = self.scene_dir / self.cams_dir / f"{vid:08d}_cam.txt"
             if not cam_path.is_file():
                 raise ViewError(cam_path, "camera file missing")
-            cam = _guard(cam_path, io.read_cam, cam_path, num_depth=self.num_depth)
+            cam = _guard(cam_path, io.read_cam, cam_path, num_depth=self.num_depth, convention=self.depth_line)
             path = self.image_path(vid)
             image = _guard(path, io.read_image, path)
         except ViewError as e:
@@ -522,7 +527,8 @@ def _reader_from(dataset_or_scene_dir, num_views, height, width) -> SceneReader:
                 raise ValueError(f"{name}={given} differs from the dataset's {have}")
         return SceneReader(next(iter(ds.scene_dirs.values())), num_views=ds.num_views, height=ds.height,
                            width=ds.width, cams_dir=ds.cams_dir, images_dir=ds.images_dir,
-                           num_depth=ds.num_depth, half_pixel=ds.half_pixel, multiple=ds.multiple)
+                           num_depth=ds.num_depth, half_pixel=ds.half_pixel, multiple=ds.multiple,
+                           depth_line=ds.depth_line)
     if isinstance(dataset_or_scene_dir, SceneReader):
         return dataset_or_scene_dir
     if num_views is None:
@@ -681,7 +687,8 @@ def _render_missing_pictures(reader: SceneReader, vid: int, paths: dict, outputs
         return
     try:
         maps = {n: _guard(paths[n], io.read_pfm, paths[n]) for n in names}
-        cam = _guard(paths["cam"], io.read_cam, paths["cam"])
+        # Output cams are always written as DEPTH_MIN DEPTH_MAX (_write_view), whatever the scene's form.
+        cam = _guard(paths["cam"], io.read_cam, paths["cam"], convention="min_max")
     except ViewError as e:
         report.failures.append(ViewFailure(vid, "load", e.file, e.message))
         return

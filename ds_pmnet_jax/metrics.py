@@ -49,7 +49,8 @@ __all__ = [
 # ---------------------------------------------------------------------------------------------
 
 
-def depth_metrics(pred, gt, mask=None, *, abs_thresholds=(), rel_thresholds=(0.01, 0.02, 0.05)) -> dict:
+def depth_metrics(pred, gt, mask=None, *, abs_thresholds=(), rel_thresholds=(0.01, 0.02, 0.05),
+                  delta_thresholds=()) -> dict:
     """Per-pixel depth errors over the valid pixels.
 
     Args:
@@ -57,12 +58,14 @@ def depth_metrics(pred, gt, mask=None, *, abs_thresholds=(), rel_thresholds=(0.0
       mask: optional bool of the same shape; only True pixels count.
       abs_thresholds: absolute error thresholds in depth units (DTU: ``(2, 4, 8)`` mm).
       rel_thresholds: relative error thresholds (``|pred - gt| / gt``).
+      delta_thresholds: ratio thresholds (``max(pred / gt, gt / pred)``, e.g. 1.25).
 
     Returns:
       ``{"mae", "rmse", "absrel", "num_valid", "abs<T" for each T, "rel<R" for each R}``:
       valid = ``gt > 0 & finite(gt) & finite(pred) & mask``; MAE and RMSE in depth units;
       AbsRel the mean of ``|pred - gt| / gt``; ``abs<T`` / ``rel<R`` the percentage (0-100) of
-      valid pixels with error strictly below the threshold. Everything but ``num_valid`` is
+      valid pixels with error strictly below the threshold; ``delta<D`` likewise for the ratio
+      (a non-positive prediction counts as a miss). Everything but ``num_valid`` is
       NaN when no pixel is valid.
     """
     pred = np.asarray(pred, np.float64)
@@ -90,7 +93,45 @@ def depth_metrics(pred, gt, mask=None, *, abs_thresholds=(), rel_thresholds=(0.0
         out[f"abs<{t:g}"] = float(100.0 * np.mean(abs_err < t)) if n else nan
     for r in rel_thresholds:
         out[f"rel<{r:g}"] = float(100.0 * np.mean(rel_err < r)) if n else nan
+    if delta_thresholds:
+        p, g = pred[valid], gt[valid]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = np.where(p > 0, np.maximum(p / g, g / p), np.inf)
+        for d in delta_thresholds:
+            out[f"delta<{d:g}"] = float(100.0 * np.mean(ratio < d)) if n else nan
     return out
+
+
+def reliability(prob, hit, num_bins: int = 10) -> dict:
+    """Calibration of predicted probabilities against observed events (a reliability table).
+
+    Args:
+      prob: ``[N]`` predicted probabilities of an event, in [0, 1].
+      hit: ``[N]`` bool, whether the event happened.
+      num_bins: equal-width bins over [0, 1] (the last one closed).
+
+    Returns:
+      ``{"bins": [{"lo", "hi", "count", "mean_prob", "frequency"}, ...], "ece", "count"}``:
+      per bin the mean predicted probability and the observed frequency (NaN for an empty
+      bin), and the expected calibration error ``ECE = sum_b (n_b / N) |frequency_b -
+      mean_prob_b|``.
+    """
+    prob = np.asarray(prob, np.float64).ravel()
+    hit = np.asarray(hit, bool).ravel()
+    if prob.shape != hit.shape:
+        raise ValueError(f"reliability: prob {prob.shape} and hit {hit.shape} differ in shape")
+    index = np.clip((prob * num_bins).astype(np.int64), 0, num_bins - 1)
+    bins, ece = [], 0.0
+    for b in range(num_bins):
+        sel = index == b
+        n = int(sel.sum())
+        mean_prob = float(prob[sel].mean()) if n else float("nan")
+        freq = float(hit[sel].mean()) if n else float("nan")
+        if n:
+            ece += n / len(prob) * abs(freq - mean_prob)
+        bins.append({"lo": b / num_bins, "hi": (b + 1) / num_bins, "count": n, "mean_prob": mean_prob,
+                     "frequency": freq})
+    return {"bins": bins, "ece": float(ece), "count": int(len(prob))}
 
 
 # ---------------------------------------------------------------------------------------------

@@ -125,6 +125,36 @@ def flow_gather(field: jax.Array, offsets: jax.Array, *, padding: str = "border"
     return values[..., 0]
 
 
+def flow_gather_coarse(coarse: jax.Array, offsets: jax.Array, factor: int = 2, *,
+                       padding: str = "border") -> jax.Array:
+    """Propagation from the coarser level: read a ``factor``-times smaller map at the coarse
+    position of each fine neighbour ``p + offset``.
+
+    Pixel centres are at integer coordinates on both grids, and fine position ``x`` is coarse
+    position ``x / factor``: the convention of ``geometry.intrinsics_at_level`` (``K`` scaled
+    with no half-pixel shift) and of the stride-2 feature pyramid (coarse pixel ``i`` is centred
+    on fine pixel ``factor * i``). Unlike reading the nearest-upsampled map (:func:`flow_gather` of
+    :func:`upsample_nearest`), which is constant inside each ``factor x factor`` block, the
+    value changes with the offset everywhere, so the offsets get a gradient.
+
+    Args:
+      coarse: ``[B, h, w]`` map at the coarser level.
+      offsets: ``[B, M, h * factor, w * factor, 2]`` offsets ``(dx, dy)`` in fine pixels.
+      factor: the size ratio of the two levels.
+      padding: ``"border"`` (clamp) or ``"zeros"``.
+
+    Returns:
+      ``[B, M, h * factor, w * factor]``.
+    """
+    batch, height, width = coarse.shape
+    fine_h, fine_w = height * factor, width * factor
+    offsets = jnp.broadcast_to(offsets, (batch, offsets.shape[1], fine_h, fine_w, 2))
+    grid = geometry.pixel_grid(fine_h, fine_w, dtype=offsets.dtype, xnp=jnp)
+    coords = (grid[None, None] + offsets) / factor
+    values, _ = geometry.bilinear_sample_batch(coarse[..., None], coords, padding=padding, xnp=jnp)
+    return values[..., 0]
+
+
 def decode_plane_flow(guide: jax.Array, residual: jax.Array) -> jax.Array:
     """Eq. 3, literally: refine an upsampled coarse plane flow with a residual field.
 

@@ -37,6 +37,7 @@ metrics.jsonl, so it reads as one uninterrupted run.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -55,10 +56,10 @@ from tqdm import tqdm
 
 from ds_pmnet_jax import config as config_lib
 from ds_pmnet_jax import metrics as metrics_lib
-from ds_pmnet_jax import training, viz
-from ds_pmnet_jax.data import layouts, pipeline, synthetic
+from ds_pmnet_jax import quiet, training, viz
+from ds_pmnet_jax.data import io, layouts, pipeline, synthetic
 from ds_pmnet_jax.experiment import ExperimentConfig
-from ds_pmnet_jax.models.ds_pmnet import DSPMNet
+from ds_pmnet_jax.models import build_model
 
 __all__ = [
     "build_datasets",
@@ -95,12 +96,41 @@ class _First:
 
 
 def _generate_synthetic(root: pathlib.Path, cfg: ExperimentConfig, progress: bool) -> None:
-    """Write ``root/train`` and ``root/val`` unless their ``scene_list.txt`` (written last) exists."""
+    """Write ``root/train`` and ``root/val`` unless their ``scene_list.txt`` (written last) exists.
+
+    Raises:
+      ValueError: an existing set was generated with other settings (its
+        ``synthetic_config.json`` differs from ``data.synthetic``): it is never reused silently.
+    """
     syn = cfg.data.synthetic
-    scene = synthetic.SceneConfig(height=syn.height, width=syn.width, num_views=syn.num_views)
+    scene = syn.scene_config()
     for name, count, seed in (("train", syn.num_train_scenes, syn.seed), ("val", syn.num_val_scenes, syn.seed + 1)):
-        if count and not (root / name / "scene_list.txt").is_file():
-            synthetic.make_dataset(root / name, count, seed, scene, progress=progress)
+        if not count:
+            continue
+        folder = root / name
+        if (folder / "scene_list.txt").is_file():
+            _check_synthetic_set(folder, count, seed, scene)
+        else:
+            synthetic.make_dataset(folder, count, seed, scene, progress=progress)
+
+
+def _check_synthetic_set(folder: pathlib.Path, count: int, seed: int, scene) -> None:
+    meta_path = folder / "synthetic_config.json"
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{meta_path}: cannot read the generator settings of the existing scenes ({e}); "
+                         f"remove {folder} to generate it again") from e
+    want = {"seed": seed, "num_scenes": count, "config": json.loads(json.dumps(dataclasses.asdict(scene)))}
+    have = {k: meta.get(k) for k in want}
+    # A key that an older generator did not write had its current default.
+    defaults = json.loads(json.dumps(dataclasses.asdict(type(scene)())))
+    have["config"] = {k: (have["config"] or {}).get(k, defaults[k]) for k in want["config"]}
+    if have != want:
+        diff = [k for k in ("seed", "num_scenes") if have[k] != want[k]]
+        diff += [f"config.{k}" for k in want["config"] if have["config"][k] != want["config"][k]]
+        raise ValueError(f"{folder} holds synthetic scenes generated with other settings ({', '.join(diff)} differ "
+                         f"from data.synthetic); use another data.root or workdir, or remove {folder}")
 
 
 def build_datasets(cfg: ExperimentConfig, workdir) -> tuple[Any, Any]:
@@ -113,7 +143,8 @@ def build_datasets(cfg: ExperimentConfig, workdir) -> tuple[Any, Any]:
     if (d.height is None) != (d.width is None):
         raise ValueError("data.height and data.width: give both, or neither")
     subset_seed = cfg.seed if d.random_subset else None
-    common = dict(num_views=d.num_views, height=d.height, width=d.width, random_subset_top_k=d.random_subset_top_k)
+    common = dict(num_views=d.num_views, height=d.height, width=d.width, random_subset_top_k=d.random_subset_top_k,
+                  depth_line=d.depth_line)
     if d.kind == "synthetic":
         if d.synthetic.num_views < d.num_views:
             raise ValueError(f"data.synthetic.num_views = {d.synthetic.num_views} renders fewer views than "
@@ -151,10 +182,11 @@ def build_datasets(cfg: ExperimentConfig, workdir) -> tuple[Any, Any]:
         return train, val
     # folder
     train = layouts.TestFolderDataset(d.root, scenes=d.train_list or None, require_gt=True,
-                                      random_subset_seed=subset_seed, **common)
+                                      random_subset_seed=subset_seed, view_ids=d.train_view_ids or None, **common)
     val = None
-    if d.val_list or d.val_root:
-        val = layouts.TestFolderDataset(val_root, scenes=d.val_list or None, require_gt=True, **common)
+    if d.val_list or d.val_root or d.val_view_ids:
+        val = layouts.TestFolderDataset(val_root, scenes=d.val_list or None, require_gt=True,
+                                        view_ids=d.val_view_ids or None, **common)
     return train, val
 
 
@@ -326,10 +358,12 @@ def write_pictures(folder, step: int, outputs: dict, sample: dict, error_max: fl
         "depth": viz.colorize_depth(outputs["depth"], dmin, dmax),
         "depth_gt": viz.colorize_depth(sample["depth_gt"], dmin, dmax, valid=valid),
         "error": viz.colorize_error(np.asarray(outputs["depth"]) - sample["depth_gt"], error_max, valid=valid),
-        "uncertainty": viz.colorize_uncertainty(outputs["uncertainty"]),
         "confidence": viz.colorize_confidence(outputs["confidence"]),
-        "flow": viz.flow_to_color(outputs["flow0"]),
     }
+    if "uncertainty" in outputs:  # DS-PMNet only
+        pictures["uncertainty"] = viz.colorize_uncertainty(outputs["uncertainty"])
+    if "flow0" in outputs:
+        pictures["flow"] = viz.flow_to_color(outputs["flow0"])
     paths = []
     for name, rgb in pictures.items():
         path = folder / f"{step:07d}_{name}.png"
@@ -367,7 +401,8 @@ def _validate(state, eval_step, batches: training.ProcessBatches, mesh, cfg: Exp
     pooled = _pool_depth_metrics(per_batch, cfg.val.abs_thresholds, cfg.val.rel_thresholds)
     out = {f"val/{k}": float(v) for k, v in pooled.items()}
     for name in ("loss", "depth", "nll"):
-        out[f"val/{name}"] = float(np.mean([float(p[name]) for p in losses]))
+        if name in losses[0]:  # the PatchmatchNet loss has no NLL
+            out[f"val/{name}"] = float(np.mean([float(p[name]) for p in losses]))
     return out
 
 
@@ -416,19 +451,40 @@ class _StopRequest:
             signal.signal(sig, handler)
 
 
-def _init_from(state: training.TrainState, path: str, mesh) -> training.TrainState:
-    """Replace params and batch_stats by those of a checkpoint (fine-tuning)."""
+def _init_from(state: training.TrainState, path: str, mesh, model_config, modules=()) -> training.TrainState:
+    """Replace params and batch_stats by those of a checkpoint (fine-tuning).
+
+    A checkpoint of the same model must match it exactly. A checkpoint of another model (a
+    converted PatchmatchNet), or a list of ``modules`` (top-level names of this model: only
+    those are taken), is a warm start: every array whose path and shape match is loaded
+    (``checkpoints.merge_matching``; PatchmatchNet's ``feature`` is DS-PMNet's ``features``), the
+    rest keeps its initial value, and what loaded and what did not is printed.
+    """
     from ds_pmnet_jax import checkpoints
 
-    variables, _ = checkpoints.load_variables(path)
-    for name in ("params", "batch_stats"):
-        ours = jax.tree_util.tree_structure(getattr(state, name))
-        theirs = jax.tree_util.tree_structure(variables[name])
-        if ours != theirs:
-            raise ValueError(f"{path}: the checkpoint's {name} do not match the model (different model config?)")
-        for a, b in zip(jax.tree_util.tree_leaves(getattr(state, name)), jax.tree_util.tree_leaves(variables[name])):
-            if a.shape != b.shape:
-                raise ValueError(f"{path}: a {name} array is {b.shape} in the checkpoint, {a.shape} in the model")
+    variables, source_config = checkpoints.load_variables(path)
+    target = {"params": state.params, "batch_stats": state.batch_stats}
+    renames = checkpoints.PATCHMATCHNET_TO_DS_PMNET if type(source_config) is not type(model_config) else {}
+    if modules or renames:
+        if modules:
+            variables = {c: {k: v for k, v in tree.items() if renames.get(k, k) in modules}
+                         for c, tree in variables.items()}
+        merged, report = checkpoints.merge_matching(target, variables, renames)
+        if not report["loaded"]:
+            raise ValueError(f"{path}: no array of this {type(source_config).__name__} checkpoint matches the "
+                             f"{type(model_config).__name__} model by path and shape")
+        print(f"warm start from {path} ({type(source_config).__name__}):\n" + checkpoints.summarize_merge(report),
+              flush=True)
+        variables = merged
+    else:
+        for name in ("params", "batch_stats"):
+            ours = jax.tree_util.tree_structure(getattr(state, name))
+            theirs = jax.tree_util.tree_structure(variables[name])
+            if ours != theirs:
+                raise ValueError(f"{path}: the checkpoint's {name} do not match the model (different model config?)")
+            for a, b in zip(jax.tree_util.tree_leaves(getattr(state, name)), jax.tree_util.tree_leaves(variables[name])):
+                if a.shape != b.shape:
+                    raise ValueError(f"{path}: a {name} array is {b.shape} in the checkpoint, {a.shape} in the model")
     repl = training.replicated(mesh)
     cast = lambda new, old: jax.device_put(np.asarray(new, old.dtype), repl)  # noqa: E731
     return state.replace(params=jax.tree_util.tree_map(cast, variables["params"], state.params),
@@ -473,7 +529,7 @@ def train_and_evaluate(config: ExperimentConfig, workdir) -> dict:
     total = config.train.num_steps or config.optim.epochs * steps_per_epoch
     views, height, width = train_ds[0]["images"].shape[:3]
 
-    model = DSPMNet(config.model)
+    model = build_model(config.model)
     tx = training.make_optimizer(config.optim, steps_per_epoch)
     schedule = training.piecewise_schedule(config.optim.learning_rate, steps_per_epoch, config.optim.decay_epochs,
                                            config.optim.decay_factor)
@@ -494,7 +550,7 @@ def train_and_evaluate(config: ExperimentConfig, workdir) -> dict:
         state = training.create_train_state(model, tx, params_key, mesh, **shape_kw)
         data_step = 0
         if config.train.init_from:
-            state = _init_from(state, config.train.init_from, mesh)
+            state = _init_from(state, config.train.init_from, mesh, config.model, config.train.init_modules)
         log.write({"event": "start", "step": 0, "steps_per_epoch": steps_per_epoch, "total_steps": total,
                    "devices": jax.device_count(), "processes": jax.process_count()})
 
@@ -645,7 +701,9 @@ def main(argv=None) -> int:
                         help="jax.distributed.initialize() with cluster auto-detection (SLURM, TPU pods, ...)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
+    quiet.silence_unactionable_warnings()
     try:
+        io.check_output_folder(args.workdir, "--workdir")
         training.initialize_distributed(args.coordinator_address, args.num_processes, args.process_id,
                                         auto=args.distributed_auto)
         overrides = list(args.overrides) + (["train.progress=False"] if args.no_progress else [])

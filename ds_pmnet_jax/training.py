@@ -53,7 +53,8 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from ds_pmnet_jax.data import pipeline
-from ds_pmnet_jax.losses import ds_pmnet_loss
+from ds_pmnet_jax.losses import ds_pmnet_loss, patchmatchnet_loss
+from ds_pmnet_jax.models.ds_pmnet import DSPMNetConfig
 
 __all__ = [
     "BATCH_KEYS",
@@ -276,10 +277,16 @@ def _forward_and_loss(model, loss_cfg, params, batch_stats, batch, key, train: b
     else:
         outputs = model.apply(variables, *args, key=key, train=False)
         new_batch_stats = batch_stats
+    if not isinstance(cfg, DSPMNetConfig):  # the PatchmatchNet port
+        loss, parts = patchmatchnet_loss(outputs, batch["depth_gt"], batch["depth_range"], mask=batch["mask"],
+                                         depth_units=loss_cfg.depth_units,
+                                         depth_range_reference=loss_cfg.depth_range_reference)
+        return loss, (parts, outputs, new_batch_stats)
     units = tuple(cfg.unit(level) for level in range(1, len(outputs["depths"]) + 1))
     loss, parts = ds_pmnet_loss(outputs, batch["depth_gt"], batch["depth_range"], units=units, sigma1=cfg.sigma1,
                                 lambda_depth=loss_cfg.lambda_depth, lambda_nll=loss_cfg.lambda_nll,
-                                mask=batch["mask"])
+                                mask=batch["mask"], depth_units=loss_cfg.depth_units,
+                                depth_range_reference=loss_cfg.depth_range_reference)
     return loss, (parts, outputs, new_batch_stats)
 
 
@@ -339,7 +346,8 @@ def make_eval_step(model, loss_cfg, key: jax.Array, mesh: Mesh):
     """The jitted ``(state, batch) -> (outputs, loss parts)`` with ``train=False``.
 
     ``outputs``: ``depth``, ``uncertainty``, ``confidence`` ``[B, H, W]`` and ``flow0`` (the
-    finest level's first plane-flow neighbour, ``[B, H, W, 2]`` pixels), batch-sharded;
+    finest level's first plane-flow neighbour, ``[B, H, W, 2]`` pixels; the PatchmatchNet port
+    has only ``depth`` and ``confidence``), batch-sharded;
     ``parts``: the loss parts over the batch, replicated. Every batch uses the same ``key``.
     """
     data, repl = batch_sharding(mesh), replicated(mesh)
@@ -347,8 +355,9 @@ def make_eval_step(model, loss_cfg, key: jax.Array, mesh: Mesh):
     def step(state: TrainState, batch: dict):
         _, (parts, outputs, _) = _forward_and_loss(model, loss_cfg, state.params, state.batch_stats, batch, key,
                                                    train=False)
-        out = {k: outputs[k] for k in EVAL_OUTPUTS}
-        out["flow0"] = outputs["flow"][:, 0]
+        out = {k: outputs[k] for k in EVAL_OUTPUTS if k in outputs}  # PatchmatchNet: no uncertainty
+        if "flow" in outputs:
+            out["flow0"] = outputs["flow"][:, 0]
         return out, parts
 
     return jax.jit(step, in_shardings=(repl, data), out_shardings=(data, repl))

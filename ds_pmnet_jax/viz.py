@@ -87,3 +87,32 @@ def save_png(path: str | pathlib.Path, rgb: np.ndarray) -> None:
         raise ValueError(f"{path}: could not write the PNG ({exc.msg.strip()})") from None
     if not ok:
         raise ValueError(f"{path}: could not write the PNG")
+
+
+def reliability_diagram(table: dict, size: int = 320) -> np.ndarray:
+    """A reliability diagram of :func:`ds_pmnet_jax.metrics.reliability`'s table as an RGB
+    ``[size, size, 3]`` uint8 picture: one bar per bin up to its observed frequency (blue), its
+    mean predicted probability as a tick (orange), and the diagonal of perfect calibration."""
+    import cv2
+
+    margin = size // 10
+    inner = size - 2 * margin
+    img = np.full((size, size, 3), 255, np.uint8)
+
+    def xy(px: float, py: float) -> tuple[int, int]:
+        return int(round(margin + px * inner)), int(round(size - margin - py * inner))
+
+    cv2.rectangle(img, xy(0, 0), xy(1, 1), (0, 0, 0), 1)
+    for b in table["bins"]:
+        if not b["count"]:
+            continue
+        cv2.rectangle(img, xy(b["lo"] + 0.01, 0), xy(b["hi"] - 0.01, b["frequency"]), (70, 110, 200), -1)
+        cv2.line(img, xy(b["lo"] + 0.01, b["mean_prob"]), xy(b["hi"] - 0.01, b["mean_prob"]), (240, 140, 20), 2)
+    cv2.line(img, xy(0, 0), xy(1, 1), (120, 120, 120), 1, cv2.LINE_AA)
+    cv2.putText(img, f"ECE {table['ece']:.3f}", (margin + 4, margin + 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
+                (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, "predicted P(|z - mu| < R2)", (margin, size - margin // 3), cv2.FONT_HERSHEY_SIMPLEX, 0.35,
+                (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, "observed", (2, margin - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
+    return img
+

@@ -77,3 +77,12 @@ def test_overrides_of_one_section_are_applied_together():
         C.apply_overrides(Sized(), ["height=None"])
     out = C.apply_overrides(Outer(), ["inner.m0=7", "inner.squared=False", "lr=0.5"])
     assert (out.inner.m0, out.inner.squared, out.lr) == (7, False, 0.5)
+
+
+def test_a_scalar_where_a_tuple_is_expected_names_the_key_and_the_type():
+    from ds_pmnet_jax.experiment import ExperimentConfig
+
+    for item, key in (("model.groups=4", "model.groups"), ("optim.decay_epochs=5", "optim.decay_epochs")):
+        with pytest.raises(ValueError, match=rf"^{key}: expected a tuple, e\.g\. \(.*\), got \d"):
+            C.apply_overrides(ExperimentConfig(), [item])
+    assert C.apply_overrides(ExperimentConfig(), ["optim.decay_epochs=(5,)"]).optim.decay_epochs == (5,)

@@ -94,7 +94,8 @@ def test_cam_round_trip_every_form(tmp_path, form, kwargs, expect_interval, expe
     dmin, dmax = 425.0, 425.0 + 2.5 * 191  # 902.5: consistent with every form
     path = tmp_path / "00000000_cam.txt"
     io.write_cam(path, E, K, dmin, dmax, form=form, **kwargs)
-    cam = io.read_cam(path)  # auto convention, num_depth=192
+    # num_depth=192; the two-number interval form must be named (auto rejects "425 2.5"), the others read in auto.
+    cam = io.read_cam(path, convention="min_interval" if form == "min_interval" else "auto")
     np.testing.assert_array_equal(cam.extrinsic, E)  # repr() round trip is exact
     np.testing.assert_array_equal(cam.intrinsic, K)
     assert cam.extrinsic.dtype == np.float64 and cam.intrinsic.dtype == np.float64
@@ -109,21 +110,56 @@ def test_cam_two_number_rule(tmp_path):
     p = write_text(tmp_path / "a.txt", CAM_TEXT.format(depth="425.0 935.0"))
     cam = io.read_cam(p)
     assert (cam.depth_min, cam.depth_max, cam.depth_interval, cam.num_depth) == (425.0, 935.0, None, None)
-    # MVSNet's original DTU: DEPTH_MIN DEPTH_INTERVAL; max = min + interval * (num_depth - 1).
+    # MVSNet's original DTU: DEPTH_MIN DEPTH_INTERVAL; max = min + interval * (num_depth - 1), once
+    # the convention says so (auto rejects it: see test_cam_auto_rejects_an_ambiguous_two_number_line).
     p = write_text(tmp_path / "b.txt", CAM_TEXT.format(depth="425 2.5"))
-    cam = io.read_cam(p)
+    cam = io.read_cam(p, convention="min_interval")
     assert (cam.depth_min, cam.depth_max, cam.depth_interval, cam.num_depth) == (425.0, 902.5, 2.5, None)
-    assert io.read_cam(p, num_depth=256).depth_max == 425.0 + 2.5 * 255
+    assert io.read_cam(p, num_depth=256, convention="min_interval").depth_max == 425.0 + 2.5 * 255
+    assert_value_error(io.read_cam, p, line=12, match="ambiguous")
     # Forcing the convention.
-    assert io.read_cam(p, convention="min_interval").depth_max == 902.5
     assert_value_error(lambda q: io.read_cam(q, convention="min_max"), p, line=12, match="must exceed")
     forced = io.read_cam(tmp_path / "a.txt", convention="min_interval")
     assert forced.depth_interval == 935.0 and forced.depth_max == 425.0 + 935.0 * 191
-    # Equal numbers: an interval (max would not exceed min).
+    # Equal numbers: an interval only when the convention says so (max would not exceed min).
     p = write_text(tmp_path / "c.txt", CAM_TEXT.format(depth="2 2"))
-    assert io.read_cam(p, num_depth=3).depth_max == 6.0
+    assert io.read_cam(p, num_depth=3, convention="min_interval").depth_max == 6.0
+    assert_value_error(lambda q: io.read_cam(q, num_depth=3), p, line=12, match="ambiguous")
     with pytest.raises(ValueError, match="convention"):
         io.read_cam(p, convention="max_min")
+
+
+@pytest.mark.parametrize("depth, implied", [("9.77 2.69", "523.56"), ("2.69 2.69", "516.48")])
+def test_cam_auto_rejects_an_ambiguous_two_number_line(tmp_path, depth, implied):
+    # Issue #14: a swapped (min > max) or equal pair used to be read as MIN INTERVAL without a word
+    # (9.77..523.56), so the depth maps went negative. In auto it is an error naming the file, the
+    # line and both readings; the implied max is worked out by hand: 9.77 + 2.69 * 191 = 523.56,
+    # 2.69 + 2.69 * 191 = 516.48.
+    p = write_text(tmp_path / "00000007_cam.txt", CAM_TEXT.format(depth=depth))
+    a, b = depth.split()
+    msg = assert_value_error(io.read_cam, p, line=12, match="ambiguous")
+    assert f"DEPTH_MAX {b} <= DEPTH_MIN {a}" in msg, msg  # the MIN MAX reading
+    assert f"DEPTH_MIN DEPTH_INTERVAL with num_depth=192, the range is {a} to {implied}" in msg, msg
+    assert "min_interval" in msg and "min_max" in msg, msg  # how to say which
+    # num_depth moves the implied max of the interval reading: 9.77 + 2.69 * 127 = 351.4.
+    if depth == "9.77 2.69":
+        assert "the range is 9.77 to 351.4 " in assert_value_error(lambda q: io.read_cam(q, num_depth=128), p, line=12)
+    # Saying which settles it.
+    assert io.read_cam(p, convention="min_interval").depth_max == pytest.approx(float(implied), abs=1e-9)
+    assert_value_error(lambda q: io.read_cam(q, convention="min_max"), p, line=12, match="must exceed")
+    # A third number says "interval" in the file itself: auto reads it.
+    p3 = write_text(tmp_path / "three.txt", CAM_TEXT.format(depth=f"{depth} 192"))
+    assert io.read_cam(p3).depth_max == pytest.approx(float(implied), abs=1e-9)
+
+
+def test_cam_auto_non_positive_second_number_is_a_bad_max(tmp_path):
+    # "2.69 -5" was reported as a bad interval, though the user wrote a max.
+    p = write_text(tmp_path / "c.txt", CAM_TEXT.format(depth="2.69 -5"))
+    msg = assert_value_error(io.read_cam, p, line=12, match=r"DEPTH_MAX -5 <= DEPTH_MIN 2\.69")
+    assert "DEPTH_INTERVAL must be > 0" not in msg, msg
+    # Read as an interval on purpose, it is the interval that is wrong.
+    assert_value_error(lambda q: io.read_cam(q, convention="min_interval"), p, line=12,
+                       match="DEPTH_INTERVAL must be > 0")
 
 
 def test_cam_three_and_four_number_lines(tmp_path):
@@ -144,7 +180,7 @@ def test_cam_three_and_four_number_lines(tmp_path):
     assert_value_error(io.read_cam, p, line=12, match="disagrees")
     for bad, match in [("425 2.5 1", "NUM_DEPTH"), ("425 2.5 12.5", "integer"), ("425 0 192 935", "INTERVAL"),
                        ("425", "2, 3 or 4"), ("425 2.5 192 935 1", "2, 3 or 4"), ("0 935", "DEPTH_MIN"),
-                       ("-5 935", "DEPTH_MIN"), ("425 -2.5", "INTERVAL")]:
+                       ("-5 935", "DEPTH_MIN"), ("425 -2.5", r"DEPTH_MAX -2\.5 <= DEPTH_MIN 425")]:
         p = write_text(tmp_path / "e.txt", CAM_TEXT.format(depth=bad))
         assert_value_error(io.read_cam, p, line=12, match=match)
     p = write_text(tmp_path / "f.txt", CAM_TEXT.format(depth="425 2.5 192"))
@@ -732,7 +768,8 @@ def test_truncated_last_number_reads_the_prefix(tmp_path):
     # The documented limit of text formats: a cut inside the last number still parses as that prefix.
     p = write_text(tmp_path / "c.txt", CAM_TEXT.format(depth="425.0 935.0").rstrip("\n")[:-3])  # "425.0 93"
     assert_value_error(lambda q: io.read_cam(q, convention="min_max"), p, line=12, match="must exceed")
-    assert io.read_cam(p).depth_interval == 93.0  # "auto" cannot tell it from MVSNet's MIN INTERVAL
+    assert_value_error(io.read_cam, p, line=12, match="ambiguous")  # "auto" no longer guesses an interval
+    assert io.read_cam(p, convention="min_interval").depth_interval == 93.0  # read as one on request
     p = write_text(tmp_path / "d.txt", CAM_TEXT.format(depth="425.0 9350.0").rstrip("\n")[:-3])  # "425.0 935"
     assert io.read_cam(p).depth_max == 935.0
     p = write_text(tmp_path / "p.txt", PAIR_TEXT.replace("2\n0\n", "2\n1 0 7.25").rstrip("\n")[:-1])

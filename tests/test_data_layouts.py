@@ -371,7 +371,7 @@ def make_dtu_train(root: pathlib.Path, scans=("scan1", "scan4"), n=3, raw_scans=
 
 def test_dtu_train_layout(tmp_path):
     K640, Es = make_dtu_train(tmp_path)
-    ds = layouts.DTUTrainDataset(tmp_path, scan_list=["scan1", "scan4"], num_views=3)
+    ds = layouts.DTUTrainDataset(tmp_path, scan_list=["scan1", "scan4"], num_views=3, depth_line="min_interval")
     assert len(ds) == 6 and ds.items() == [("scan1", 0), ("scan1", 1), ("scan1", 2),
                                              ("scan4", 0), ("scan4", 1), ("scan4", 2)]
     s = ds[1]
@@ -402,14 +402,70 @@ def test_dtu_train_layout(tmp_path):
     assert s4["object_mask"].all()
 
 
+def test_dtu_train_depth_line_convention(tmp_path):
+    # MVSNet's "425 2.5" cams: "auto" will not guess an interval (issue #14); the error names the
+    # cam file, its line and both readings, and depth_line="min_interval" reads 425..902.5.
+    make_dtu_train(tmp_path, scans=("scan1",))
+    cam = tmp_path / "Cameras" / "train" / "00000001_cam.txt"
+    with pytest.raises(ValueError) as info:
+        layouts.DTUTrainDataset(tmp_path, scan_list=["scan1"], num_views=2)[1]
+    msg = str(info.value)
+    assert msg.startswith(f"{cam}, line 12: ambiguous depth line '425.0 2.5'"), msg
+    assert "the range is 425.0 to 902.5" in msg and "DEPTH_MAX 2.5 <= DEPTH_MIN 425.0" in msg, msg
+    s = layouts.DTUTrainDataset(tmp_path, scan_list=["scan1"], num_views=2, depth_line="min_interval")[1]
+    np.testing.assert_array_equal(s["depth_range"], np.float32([425.0, 902.5]))
+    with pytest.raises(ValueError, match=r"depth_line must be one of \('auto', 'min_max', 'min_interval'\)"):
+        layouts.DTUTrainDataset(tmp_path, scan_list=["scan1"], num_views=2, depth_line="min-interval")
+
+
+def test_train_build_datasets_passes_data_depth_line(tmp_path):
+    # configs/dtu.py reads MVSNet's "425 2.5" cams as MIN INTERVAL (auto would refuse them), and
+    # build_datasets hands data.depth_line to both the training and the validation set.
+    from ds_pmnet_jax import config as config_lib
+    from ds_pmnet_jax import train
+    from ds_pmnet_jax.experiment import DataConfig
+
+    make_dtu_train(tmp_path, scans=("scan1",))
+    (tmp_path / "train.txt").write_text("scan1\n")
+    overrides = [f"data.root={tmp_path}", f"data.train_list={tmp_path / 'train.txt'}",
+                 f"data.val_list={tmp_path / 'train.txt'}"]
+    cfg = config_lib.load_config(pathlib.Path(__file__).resolve().parents[1] / "configs" / "dtu.py", overrides)
+    assert cfg.data.depth_line == "min_interval"
+    train_ds, val_ds = train.build_datasets(cfg, tmp_path / "work")
+    assert train_ds.depth_line == val_ds.depth_line == "min_interval"
+    np.testing.assert_array_equal(val_ds[0]["depth_range"], np.float32([425.0, 902.5]))  # 425 + 2.5 * 191
+    auto = config_lib.apply_override(cfg, "data.depth_line=auto")
+    with pytest.raises(ValueError, match=r"00000000_cam\.txt, line 12: ambiguous depth line"):
+        train.build_datasets(auto, tmp_path / "work")[1][0]
+    with pytest.raises(ValueError, match="DataConfig.depth_line must be one of"):
+        DataConfig(depth_line="interval")
+
+
+def test_test_folder_and_blendedmvs_take_the_depth_line_convention(tmp_path):
+    # A test-layout scene whose cams say DEPTH_MIN DEPTH_INTERVAL (5 + 0.5 * 19 = 14.5 with 20 planes).
+    Ks, Es, _, _ = make_test_scene(tmp_path / "s", n=3, H=24, W=32, depth=False)
+    for i in range(3):
+        io.write_cam(tmp_path / "s" / "cams" / f"{i:08d}_cam.txt", Es[i], Ks[i], 5.0, 14.5, depth_interval=0.5)
+    with pytest.raises(ValueError, match=r"00000000_cam\.txt, line 12: ambiguous depth line '5\.0 0\.5'"):
+        layouts.TestFolderDataset(tmp_path / "s", num_views=2)[0]
+    ds = layouts.TestFolderDataset(tmp_path / "s", num_views=2, num_depth=20, depth_line="min_interval")
+    np.testing.assert_array_equal(ds[0]["depth_range"], np.float32([5.0, 14.5]))
+    with pytest.raises(ValueError, match="depth_line must be one of"):
+        layouts.TestFolderDataset(tmp_path / "s", num_views=2, depth_line="interval")
+    with pytest.raises(ValueError, match="depth_line must be one of"):
+        layouts.BlendedMVSDataset(tmp_path, scene_list=["s"], num_views=2, depth_line="max_min")
+
+
 def test_dtu_train_lights_lists_and_errors(tmp_path):
     make_dtu_train(tmp_path)
-    ds = layouts.DTUTrainDataset(tmp_path, scan_list=["scan1"], num_views=2, light_idx="all")
+    ds = layouts.DTUTrainDataset(tmp_path, scan_list=["scan1"], num_views=2, light_idx="all",
+                                 depth_line="min_interval")
     assert len(ds) == 21 and ds.items()[:8] == [("scan1", 0)] * 7 + [("scan1", 1)]
     lights = [int(round(ds[i]["images"][0, 0, 0, 1] * 255)) for i in range(7)]
     assert lights == list(range(7))
     # num_depth moves the implied max of the MIN INTERVAL cams.
-    ds = layouts.DTUTrainDataset(tmp_path, scan_list=["scan1"], num_views=2, num_depth=128, height=256, width=320)
+    ds = layouts.DTUTrainDataset(tmp_path, scan_list=["scan1"], num_views=2, num_depth=128, height=256, width=320,
+                                 depth_line="min_interval")
     s = ds[0]
     np.testing.assert_array_equal(s["depth_range"], np.float32([425.0, 425.0 + 2.5 * 127]))
     assert s["images"].shape == (2, 256, 320, 3)

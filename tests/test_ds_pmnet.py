@@ -142,11 +142,15 @@ def test_base_pattern_and_config_validation():
 # ---------------------------------------------------------------------------------------------
 
 
-def test_loss_matches_numpy_reference():
+@pytest.mark.parametrize("depth_units,dmin,dmax", [("dataset", 2.0, 8.0), ("range", 2.0, 8.0),
+                                                 ("range", 425.0, 902.5)])
+def test_loss_matches_numpy_reference(depth_units, dmin, dmax):
     rng = np.random.default_rng(4)
     B, S, H, W = 1, 2, 16, 16
-    dmin, dmax = 2.0, 8.0
-    gt = rng.uniform(1.5, 9.0, size=(B, H, W)).astype(np.float32)  # some pixels out of range
+    # L_depth's unit: the data's, or (d_max - d_min) / 477.5, which is exactly 1 mm on DTU's
+    # training range (425 to 902.5 mm), so the DTU recipe keeps its numbers.
+    unit = 1.0 if depth_units == "dataset" else (dmax - dmin) / 477.5
+    gt = rng.uniform(0.75 * dmin, 1.125 * dmax, size=(B, H, W)).astype(np.float32)  # some pixels out of range
     gt[0, :3] = 0.0
     cfg = DSPMNetConfig()
     units = tuple(cfg.unit(l) for l in range(1, 5))
@@ -158,14 +162,15 @@ def test_loss_matches_numpy_reference():
         outputs["alpha"].append(jax.nn.softmax(jnp.asarray(rng.normal(size=(B, S, h, h, 2)), jnp.float32), -1))
         outputs["sigma2"].append(jnp.asarray(1 + rng.uniform(0, 5, (B, S, h, h)), jnp.float32))
     dr = jnp.asarray([[dmin, dmax]], jnp.float32)
-    loss, parts = ds_pmnet_loss(outputs, jnp.asarray(gt), dr, units=units, lambda_depth=1.0, lambda_nll=0.5)
+    loss, parts = ds_pmnet_loss(outputs, jnp.asarray(gt), dr, units=units, lambda_depth=1.0, lambda_nll=0.5,
+                                depth_units=depth_units)
     ref_depth = ref_nll = 0.0
     for level in range(1, 5):
         f = 2 ** (4 - level)
         g = gt[:, ::f, ::f].astype(np.float64)
         valid = (g >= dmin) & (g <= dmax)
         d = np.asarray(outputs["depths"][level - 1])
-        ref_depth += np.abs(g - d)[valid].mean()
+        ref_depth += np.abs(g - d)[valid].mean() / unit
         t_gt = (1 / np.where(valid, g, dmax) - 1 / dmax) / (1 / dmin - 1 / dmax)
         z = (t_gt - np.asarray(outputs["t"][level - 1])) / units[level - 1]
         a = np.asarray(outputs["alpha"][level - 1])

@@ -281,6 +281,31 @@ def test_reader_matches_the_dataset_and_flow_grid(tmp_path):
     np.testing.assert_array_equal(grid[4:8, 12:18], 0)
 
 
+def test_reader_takes_the_depth_line_convention(tmp_path):
+    # Cams in MVSNet's DEPTH_MIN DEPTH_INTERVAL form (issue #14): "auto" refuses the view, naming the
+    # cam file and its line; depth_line="min_interval" reads them (max = min + 0.25 * 15), and a
+    # TestFolderDataset hands its setting on to the reader infer_scene makes of it.
+    scene = synthetic.make_scene(synthetic.SceneConfig(height=32, width=48, num_views=3, seed=1, supersample=1))
+    scene_dir = synthetic.write_scene(scene, tmp_path / "s")
+    dmin = scene.depth_range[0]
+    for v in range(3):
+        io.write_cam(scene_dir / "cams" / f"{v:08d}_cam.txt", scene.E[v], scene.K[v], dmin, dmin + 0.25 * 15,
+                     depth_interval=0.25)
+    with pytest.raises(inference.ViewError) as info:
+        inference.SceneReader(scene_dir, num_views=2).load(0)
+    assert info.value.file == str(scene_dir / "cams" / "00000000_cam.txt")
+    assert "line 12: ambiguous depth line" in info.value.message, info.value.message
+    reader = inference.SceneReader(scene_dir, num_views=2, num_depth=16, depth_line="min_interval")
+    np.testing.assert_array_equal(reader.load(0)["depth_range"], np.float32([dmin, dmin + 0.25 * 15]))
+    ds = layouts.TestFolderDataset(scene_dir, num_views=2, num_depth=16, depth_line="min_interval")
+    from_ds = inference._reader_from(ds, None, None, None)
+    assert from_ds.depth_line == "min_interval"
+    for i in range(len(ds)):
+        np.testing.assert_array_equal(from_ds.load(ds.items()[i][1])["depth_range"], ds[i]["depth_range"])
+    with pytest.raises(ValueError, match="depth_line must be one of"):
+        inference.SceneReader(scene_dir, num_views=2, depth_line="max_min")
+
+
 def test_eval_config_and_random_init_shapes(weights):
     cfg = evaluate.EvalConfig()
     assert evaluate.fusion_config(cfg) == fusion.PRESETS["dtu"]

@@ -27,6 +27,8 @@ import numpy as np
 
 __all__ = [
     "Camera",
+    "DEPTH_LINE_CONVENTIONS",
+    "check_depth_line",
     "read_cam",
     "write_cam",
     "read_pair",
@@ -123,7 +125,14 @@ def _parse_int(path, line: int, token: str, what: str) -> int:
 # cam.txt
 # --------------------------------------------------------------------------------------------
 
-_CONVENTIONS = ("auto", "min_max", "min_interval")
+DEPTH_LINE_CONVENTIONS = ("auto", "min_max", "min_interval")
+
+
+def check_depth_line(convention, what: str = "depth_line") -> str:
+    """``convention`` if it is one of :data:`DEPTH_LINE_CONVENTIONS`, else ``ValueError`` naming ``what``."""
+    if convention not in DEPTH_LINE_CONVENTIONS:
+        raise ValueError(f"{what} must be one of {DEPTH_LINE_CONVENTIONS}, got {convention!r}")
+    return convention
 
 
 def read_cam(path, *, num_depth: int = 192, convention: str = "auto") -> Camera:
@@ -152,8 +161,13 @@ def read_cam(path, *, num_depth: int = 192, convention: str = "auto") -> Camera:
 
     Two numbers ``a b`` with ``convention="auto"``: ``b > a`` means ``b`` is DEPTH_MAX (an
     interval larger than the nearest depth would make a range of ~``num_depth`` times that depth,
-    which no data set uses); ``0 < b <= a`` means ``b`` is an interval. ``convention="min_max"``
-    or ``"min_interval"`` forces the reading (``"min_max"`` also rejects 3- and 4-number lines).
+    which no data set uses). ``b <= a`` is an error naming both readings: it is either a swapped
+    or degenerate ``MIN MAX`` (e.g. ``9.77 2.69``) or an interval (MVSNet's ``425 2.5``), and
+    guessing the interval turns the first case into a wrong range without a warning. A file set
+    in the interval form must say so: ``convention="min_interval"`` (the data set's
+    ``depth_line`` setting) or a third number. ``convention="min_max"`` or ``"min_interval"``
+    forces the reading of a two-number line (``"min_max"`` also rejects 3- and 4-number lines,
+    which ``"auto"`` and ``"min_interval"`` read as above).
 
     Checks: extrinsic last row is exactly ``0 0 0 1``; ``R`` orthonormal (``|R R^T - I|`` <= 1e-3
     elementwise) with ``det R > 0``; ``K[2] == (0, 0, 1)``, ``fx, fy > 0``; ``0 < depth_min <
@@ -162,16 +176,17 @@ def read_cam(path, *, num_depth: int = 192, convention: str = "auto") -> Camera:
     Args:
         path: the file.
         num_depth: planes assumed for the two-number ``DEPTH_MIN DEPTH_INTERVAL`` form only.
-        convention: ``"auto"``, ``"min_max"`` or ``"min_interval"``.
+        convention: the two-number depth line's reading: ``"auto"``, ``"min_max"`` or
+            ``"min_interval"`` (:data:`DEPTH_LINE_CONVENTIONS`).
 
     Returns:
         :class:`Camera` (float64 matrices; ``depth_interval``/``num_depth`` as given in the file).
 
     Raises:
-        ValueError: malformed content, naming the file and the 1-based line.
+        ValueError: malformed content, naming the file and the 1-based line; in ``"auto"``, a
+            two-number line whose second number is not larger than the first.
     """
-    if convention not in _CONVENTIONS:
-        raise ValueError(f"convention must be one of {_CONVENTIONS}, got {convention!r}")
+    check_depth_line(convention, "convention")
     if not isinstance(num_depth, (int, np.integer)) or num_depth < 2:
         raise ValueError(f"num_depth must be an integer >= 2, got {num_depth!r}")
     lines = _read_text(path)
@@ -234,7 +249,9 @@ def read_cam(path, *, num_depth: int = 192, convention: str = "auto") -> Camera:
     if n == 2:
         a, b = values
         if convention == "auto":
-            convention = "min_max" if b > a else "min_interval"
+            if not b > a:
+                raise _ambiguous_two_numbers(path, d_line, d_tokens, a, b, num_depth)
+            convention = "min_max"
         if convention == "min_max":
             depth_min, depth_max = a, b
         else:
@@ -285,6 +302,24 @@ def read_cam(path, *, num_depth: int = 192, convention: str = "auto") -> Camera:
     )
 
 
+def _ambiguous_two_numbers(path, line: int, tokens: list[str], a: float, b: float, num_depth: int) -> ValueError:
+    """The ``"auto"`` error for a two-number depth line ``a b`` with ``b <= a``: both readings."""
+    text = " ".join(tokens)
+    as_max = f"read as DEPTH_MIN DEPTH_MAX, DEPTH_MAX {tokens[1]} <= DEPTH_MIN {tokens[0]}"
+    if not b > 0:  # a non-positive second number cannot be an interval: only the MIN MAX reading remains
+        return _fail(path, line, f"depth line {text!r}: {as_max} (and a non-positive number is no interval "
+                                 "either); write the depth range as DEPTH_MIN DEPTH_MAX with DEPTH_MAX > DEPTH_MIN")
+    implied = a + b * (num_depth - 1)
+    return _fail(
+        path,
+        line,
+        f"ambiguous depth line {text!r}: {as_max} (swapped or equal?); read as DEPTH_MIN DEPTH_INTERVAL "
+        f"with num_depth={num_depth}, the range is {tokens[0]} to {implied:.6g} (= {tokens[0]} + {tokens[1]} * "
+        f"{num_depth - 1}). Say which: depth_line/convention 'min_interval' (MVSNet's DTU cams) or "
+        "'min_max' (then fix the numbers)",
+    )
+
+
 def _fmt(x) -> str:
     """Shortest text that parses back to the same float64."""
     return repr(float(x))
@@ -310,7 +345,8 @@ def write_cam(
         depth_min, depth_max: depth range, dataset units.
         depth_interval, num_depth: optional; choose the depth-line form with ``form``.
         form: ``"min_max"`` (``MIN MAX``), ``"min_interval"`` (``MIN INTERVAL``; needs
-            ``depth_interval`` and requires ``max = min + interval * (D - 1)`` for an integer D),
+            ``depth_interval`` and requires ``max = min + interval * (D - 1)`` for an integer D;
+            read it back with ``read_cam(convention="min_interval", num_depth=D)``),
             ``"min_interval_num"`` (``MIN INTERVAL NUM``; needs both and
             ``max = min + interval * (num - 1)``), ``"min_interval_num_max"`` (colmap2mvsnet).
             ``"auto"``: ``min_max`` when neither is given, ``min_interval`` when only the interval
@@ -588,3 +624,12 @@ def write_image(path, image) -> None:
         raise ValueError(f"{os.fspath(path)}: OpenCV failed to encode the image")
     with open(path, "wb") as f:
         f.write(encoded.tobytes())
+
+
+def check_output_folder(path, what: str) -> None:
+    """Raise ``ValueError`` when the output folder ``path`` (named ``what`` in the message, e.g.
+    ``"--out"``) is an existing file, before anything is computed."""
+    path = os.fspath(path)
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise ValueError(f"{what} {path}: an existing file, not a folder; give a folder (it is created if missing)")
+

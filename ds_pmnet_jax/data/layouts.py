@@ -371,7 +371,8 @@ class _Base:
     """Index of entries + shared view selection. Subclasses provide ``_load(entry, view_ids)``."""
 
     def __init__(self, *, num_views, height, width, multiple, half_pixel, random_subset_seed,
-                 random_subset_top_k, short_sources, num_depth):
+                 random_subset_top_k, short_sources, num_depth, depth_line):
+        io.check_depth_line(depth_line)  # at construction: a typo must not wait for the first sample
         if num_views < 1:
             raise ValueError(f"num_views must be >= 1, got {num_views}")
         _check_target(height, width, multiple)
@@ -383,10 +384,15 @@ class _Base:
         self.random_subset_top_k = random_subset_top_k
         self.short_sources = short_sources
         self.num_depth = int(num_depth)
+        self.depth_line = depth_line
         self.entries: list[_Entry] = []
         self.skipped: list[tuple[str, int]] = []
+        self.view_subset: frozenset[int] | None = None
 
     def _add_pairs(self, scene: str, pairs, lights=(None,)) -> None:
+        if self.view_subset is not None:  # references and sources both from the subset
+            pairs = [(ref, [(s, score) for s, score in sources if int(s) in self.view_subset])
+                     for ref, sources in pairs if int(ref) in self.view_subset]
         for ref, sources in pairs:
             if not sources and self.num_views > 1:
                 self.skipped.append((scene, ref))
@@ -427,7 +433,27 @@ class _Base:
     def _cam(self, path: pathlib.Path) -> io.Camera:
         if not path.is_file():
             raise ValueError(f"{path}: camera file missing")
-        return io.read_cam(path, num_depth=self.num_depth)
+        return io.read_cam(path, num_depth=self.num_depth, convention=self.depth_line)
+
+
+def parse_view_ids(spec: str) -> list[int]:
+    """``"0-59"`` -> ``[0, ..., 59]``; ``"0-9,20,30-31"``: comma-separated ids and inclusive ranges.
+
+    Raises:
+      ValueError: naming the spec, for anything else (empty, reversed or negative ranges).
+    """
+    ids: list[int] = []
+    for part in str(spec).split(","):
+        part = part.strip()
+        lo, sep, hi = part.partition("-")
+        try:
+            a, b = (int(lo), int(hi)) if sep else (int(part), int(part))
+        except ValueError:
+            raise ValueError(f"view ids {spec!r}: {part!r} is not an id or a range like 0-59") from None
+        if a < 0 or b < a:
+            raise ValueError(f"view ids {spec!r}: {part!r} is not an increasing range of ids >= 0")
+        ids.extend(range(a, b + 1))
+    return ids
 
 
 def _find_image(folder: pathlib.Path, stem: str) -> pathlib.Path:
@@ -464,7 +490,13 @@ class TestFolderDataset(_Base):
         require_gt: raise if a reference has no ``depth_gt`` file.
         cams_dir, images_dir: sub-folder names (e.g. ``cams_1`` of PatchmatchNet's DTU test data).
         num_depth: planes assumed by two-number ``DEPTH_MIN DEPTH_INTERVAL`` cams.
+        depth_line: how a two-number cam depth line is read (``io.read_cam``'s ``convention``):
+            ``"auto"`` (``MIN MAX``; a second number not above the first is an error),
+            ``"min_max"`` or ``"min_interval"`` (MVSNet's ``425 2.5``).
         half_pixel: K convention on resize (module docstring).
+        view_ids: optional ids (an iterable of ints, or a string such as ``"0-59"`` or
+            ``"0-9,20"``, see :func:`parse_view_ids`): only these views are references, and only
+            these are sources (a held-out split of one scene that never sees the other part).
     """
 
     __test__ = False  # not a pytest test class despite the name
@@ -472,11 +504,14 @@ class TestFolderDataset(_Base):
     def __init__(self, root_or_scene_dirs, *, num_views, height=None, width=None, scenes=None,
                  random_subset_seed=None, random_subset_top_k=10, require_gt=False,
                  short_sources="repeat", num_depth=192, half_pixel=False, multiple=8, cams_dir="cams",
-                 images_dir="images"):
+                 images_dir="images", view_ids=None, depth_line="auto"):
         super().__init__(num_views=num_views, height=height, width=width, multiple=multiple,
                          half_pixel=half_pixel, random_subset_seed=random_subset_seed,
                          random_subset_top_k=random_subset_top_k, short_sources=short_sources,
-                         num_depth=num_depth)
+                         num_depth=num_depth, depth_line=depth_line)
+        if view_ids is not None:
+            self.view_subset = frozenset(parse_view_ids(view_ids) if isinstance(view_ids, str) else
+                                         (int(v) for v in view_ids))
         self.require_gt = bool(require_gt)
         self.cams_dir, self.images_dir = str(cams_dir), str(images_dir)
         self.scene_dirs: dict[str, pathlib.Path] = {}
@@ -555,8 +590,9 @@ class DTUTrainDataset(_Base):
     * The cams' K is for the 1/4-size 160 x 128 feature map: K for the 640 x 512 images is
       ``K[:2] * 4`` (``intrinsic_scale``). PatchmatchNet's ``Cameras_1/train`` has the same K
       (its loader multiplies by 0.5 for 1/8 and doubles per level) with a ``MIN MAX`` depth line;
-      MVSNet's ``Cameras/train`` has ``425 2.5`` (MIN INTERVAL; MVSNet uses 192 planes and scales the
-      interval by 1.06 -- pass ``num_depth`` to choose the implied max, default 192 -> 902.5).
+      MVSNet's ``Cameras/train`` has ``425 2.5`` (MIN INTERVAL, so ``depth_line="min_interval"``;
+      MVSNet uses 192 planes and scales the interval by 1.06 -- pass ``num_depth`` to choose the
+      implied max, default 192 -> 902.5).
     * The 640 x 512 images are the 1600 x 1200 originals halved to 800 x 600 and centre-cropped by
       (44 rows, 80 columns). ``Depths_raw`` maps are at 1600 x 1200: nearest half
       (``[::2, ::2]``) then ``[44:556, 80:720]`` -- exactly what PatchmatchNet does.
@@ -570,6 +606,8 @@ class DTUTrainDataset(_Base):
         light_idx: 0..6, or ``"all"`` (7 samples per (scan, view), light-minor order).
         depth_source: ``"raw"``, ``"lowres"`` or ``"auto"`` (raw if the folder exists).
         cams_dir: ``"Cameras"`` (MVSNet) or ``"Cameras_1"`` (PatchmatchNet).
+        depth_line: ``"min_interval"`` for MVSNet's ``Cameras`` (``425 2.5``; ``"auto"`` rejects
+            that line as ambiguous), ``"auto"`` or ``"min_max"`` for ``Cameras_1``.
         height, width, random_subset_seed, random_subset_top_k, short_sources, num_depth,
         half_pixel: as for :class:`TestFolderDataset`.
     """
@@ -580,11 +618,11 @@ class DTUTrainDataset(_Base):
 
     def __init__(self, root, *, scan_list, num_views, light_idx=3, depth_source="auto", cams_dir="Cameras",
                  intrinsic_scale=4.0, height=None, width=None, random_subset_seed=None, random_subset_top_k=10,
-                 short_sources="repeat", num_depth=192, half_pixel=False, multiple=8):
+                 short_sources="repeat", num_depth=192, half_pixel=False, multiple=8, depth_line="auto"):
         super().__init__(num_views=num_views, height=height, width=width, multiple=multiple,
                          half_pixel=half_pixel, random_subset_seed=random_subset_seed,
                          random_subset_top_k=random_subset_top_k, short_sources=short_sources,
-                         num_depth=num_depth)
+                         num_depth=num_depth, depth_line=depth_line)
         self.root = pathlib.Path(root)
         if light_idx == "all":
             lights = tuple(range(7))
@@ -666,16 +704,17 @@ class BlendedMVSDataset(_Base):
         num_views: V.
         use_masked: read ``{id}_masked.jpg`` (background blacked out) instead of ``{id}.jpg``.
         height, width, random_subset_seed, random_subset_top_k, short_sources, num_depth,
-        half_pixel: as for :class:`TestFolderDataset`.
+        half_pixel, depth_line: as for :class:`TestFolderDataset` (the release's 4-number depth
+            lines read the same under ``"auto"`` and ``"min_interval"``).
     """
 
     def __init__(self, root, *, scene_list, num_views, use_masked=False, height=None, width=None,
                  random_subset_seed=None, random_subset_top_k=10, short_sources="repeat", num_depth=192,
-                 half_pixel=False, multiple=8):
+                 half_pixel=False, multiple=8, depth_line="auto"):
         super().__init__(num_views=num_views, height=height, width=width, multiple=multiple,
                          half_pixel=half_pixel, random_subset_seed=random_subset_seed,
                          random_subset_top_k=random_subset_top_k, short_sources=short_sources,
-                         num_depth=num_depth)
+                         num_depth=num_depth, depth_line=depth_line)
         self.root = pathlib.Path(root)
         self.use_masked = bool(use_masked)
         self.scenes = _resolve_names(scene_list, "scene")

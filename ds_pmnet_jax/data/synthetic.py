@@ -107,6 +107,9 @@ class SceneConfig:
       supersample: s x s colour rays per pixel (box-filter antialiasing); depth is always the
         single ray through the pixel centre.
       noise_std: per-view Gaussian image noise (0 = none, the default), in [0, 1] units.
+      exposure_jitter: per-view exposure change: every view's linear colour is multiplied by
+        ``exp(u)``, ``u`` uniform in ``+-exposure_jitter`` (0 = none, the default), as a camera
+        with auto-exposure does between frames.
     Ground-truth metadata:
       depth_margin: depth_range = (min valid depth * (1 - m), max valid depth * (1 + m)).
       pair_stride, pair_depth_tol: pair scores use every ``pair_stride``-th pixel of each view;
@@ -164,6 +167,7 @@ class SceneConfig:
     light_jitter_deg: float = 20.0
     supersample: int = 2
     noise_std: float = 0.0
+    exposure_jitter: float = 0.0
     # ground-truth metadata
     depth_margin: float = 0.05
     pair_stride: int = 4
@@ -200,6 +204,8 @@ class SceneConfig:
             raise ValueError(f"SceneConfig.ambient must be in [0, 1], got {self.ambient}")
         if self.noise_std < 0:
             raise ValueError(f"SceneConfig.noise_std must be >= 0, got {self.noise_std}")
+        if self.exposure_jitter < 0:
+            raise ValueError(f"SceneConfig.exposure_jitter must be >= 0, got {self.exposure_jitter}")
         for name in ("plane_half_extent_range", "box_half_size_range", "sphere_radius_range",
                      "sine_freq_range", "weak_freq_range", "checker_size_range"):
             lo, hi = getattr(self, name)
@@ -709,7 +715,8 @@ def make_scene(config_or_seed: SceneConfig | int = 0, *, primitives=None, extrin
     config = config_or_seed if isinstance(config_or_seed, SceneConfig) else SceneConfig(seed=int(config_or_seed))
     rng = np.random.default_rng(config.seed)
     # Independent streams, so changing e.g. the camera jitter does not reshuffle the content.
-    rng_cams, rng_content, rng_light, rng_noise = rng.spawn(4)
+    # (spawn(5)'s first four children are spawn(4)'s: the exposure stream changes no older scene.)
+    rng_cams, rng_content, rng_light, rng_noise, rng_exposure = rng.spawn(5)
     E = camera_poses(config, rng_cams) if extrinsics is None else np.asarray(extrinsics, np.float64)
     if E.ndim != 3 or E.shape[1:] != (4, 4):
         raise ValueError(f"extrinsics must be [N, 4, 4], got {E.shape}")
@@ -723,9 +730,12 @@ def make_scene(config_or_seed: SceneConfig | int = 0, *, primitives=None, extrin
     K = np.broadcast_to(intrinsics(config), (n, 3, 3)).copy()
     images = np.zeros((n, config.height, config.width, 3), np.uint8)
     depths = np.zeros((n, config.height, config.width), np.float32)
+    gains = np.exp(rng_exposure.uniform(-config.exposure_jitter, config.exposure_jitter, n))
     for v in range(n):
         color, depth, _ = render_view(content, K[v], E[v], config.height, config.width, light_dir=light,
                                       ambient=config.ambient, supersample=config.supersample)
+        if config.exposure_jitter > 0:
+            color = color * gains[v]
         if config.noise_std > 0:
             color = color + rng_noise.normal(scale=config.noise_std, size=color.shape)
         images[v] = np.rint(np.clip(color, 0.0, 1.0) * 255.0).astype(np.uint8)

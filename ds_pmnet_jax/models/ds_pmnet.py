@@ -28,6 +28,7 @@ from ds_pmnet_jax.modules.matcher import LAYOUTS, ProbabilisticMatcher, matcher_
 from ds_pmnet_jax.modules.plane_indicator import PlaneIndicator, base_pattern, fixed_flow, upsample_flow
 
 NUM_LEVELS = 4
+PROPAGATION_READS = ("coarse", "upsampled")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,6 +45,14 @@ class DSPMNetConfig:
       num_neighbors: M, the plane-flow neighbours; base_dilation: d of the ring base pattern.
       corr_radius: R1 of the intra-view correlation; decoder_width, decoder_blocks,
         decoder_slope: the plane-flow decoder; flow_upsample: how F_1 is upsampled in eq. 3.
+      decoder_norm: ``"per_level"`` (the shared trunk's convolutions with one BatchNorm per
+        level, so eval mode normalises each level with its own statistics) or ``"shared"``
+        (one BatchNorm for the three levels, whose running statistics mix them).
+      propagation_read: how stage II reads the previous estimate at a neighbour ``p + F[p]``:
+        ``"coarse"`` samples the previous level's map bilinearly at the corresponding coarse
+        position, so the hypothesis varies smoothly with the flow and the flow gets a gradient
+        everywhere; ``"upsampled"`` samples the nearest-upsampled map bilinearly, which is
+        constant inside each 2x2 block (zero gradient with respect to the flow there).
       uncertainty_channels, regulariser_channels: matcher widths.
       regulariser_depth_blocks: inference only (``train=False``): for each of the regulariser's
         three 3x3x3 convolutions, how many hypothesis planes one 2D convolution computes at once
@@ -82,6 +91,8 @@ class DSPMNetConfig:
     decoder_blocks: int = 4
     decoder_slope: float = 0.1
     flow_upsample: str = "bilinear"
+    decoder_norm: str = "per_level"
+    propagation_read: str = "coarse"
     uncertainty_channels: tuple = (16, 8)
     regulariser_channels: int = 8
     regulariser_depth_blocks: tuple = (2, 4, 16)
@@ -104,6 +115,11 @@ class DSPMNetConfig:
             raise ValueError(f"DSPMNetConfig.propagation must be 'plane_flow' or 'fixed', got {self.propagation!r}")
         if self.perturbation not in ("laplace", "uniform"):
             raise ValueError(f"DSPMNetConfig.perturbation must be 'laplace' or 'uniform', got {self.perturbation!r}")
+        if self.decoder_norm not in ("per_level", "shared"):
+            raise ValueError(f"DSPMNetConfig.decoder_norm must be 'per_level' or 'shared', got {self.decoder_norm!r}")
+        if self.propagation_read not in PROPAGATION_READS:
+            raise ValueError(f"DSPMNetConfig.propagation_read must be one of {PROPAGATION_READS}, got "
+                             f"{self.propagation_read!r}")
         if self.matcher_layout not in LAYOUTS:
             raise ValueError(f"DSPMNetConfig.matcher_layout must be one of {LAYOUTS}, got {self.matcher_layout!r}")
         if len(self.regulariser_depth_blocks) != 3 or min(self.regulariser_depth_blocks) < 1:
@@ -178,7 +194,7 @@ class DSPMNet(nn.Module):
         if cfg.propagation == "plane_flow":
             f1, f2, f3 = PlaneIndicator(cfg.num_neighbors, cfg.base_dilation, cfg.corr_radius, cfg.decoder_width,
                                         cfg.decoder_blocks, cfg.decoder_slope, cfg.flow_upsample,
-                                        name="plane_indicator")(tuple(f[:, 0] for f in feats[:3]), train)
+                                        cfg.decoder_norm, name="plane_indicator")(tuple(f[:, 0] for f in feats[:3]), train)
             flows = (f1, f2, f3, 2.0 * upsample_flow(f3, 2, cfg.flow_upsample))
         else:
             flows = tuple(fixed_flow(pattern, batch, h, w, level) for level, (h, w) in enumerate(sizes, start=1))
@@ -202,7 +218,11 @@ class DSPMNet(nn.Module):
                     parts = [samplers.uniform_perturbation(mu_up, half, cfg.m2[level - 1])]
                 m1 = cfg.m1[level - 1]
                 if m1:
-                    parts.append(samplers.flow_gather(mu_up, flows[level - 1][:, :m1]))
+                    flow = flows[level - 1][:, :m1]
+                    if cfg.propagation_read == "coarse":
+                        parts.append(samplers.flow_gather_coarse(jax.lax.stop_gradient(mu), flow))
+                    else:
+                        parts.append(samplers.flow_gather(mu_up, flow))
                 hyps = samplers.sort_hypotheses(jnp.concatenate(parts, axis=1))
             K_l = geometry.intrinsics_at_level(K, level, NUM_LEVELS, xnp=jnp)
             matcher_kwargs = dict(groups=cfg.groups[level - 1], uncertainty_channels=cfg.uncertainty_channels,

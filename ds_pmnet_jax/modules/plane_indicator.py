@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ds_pmnet_jax import costs, samplers
-from ds_pmnet_jax.layers import ConvBnLeakyReLU, conv
+from ds_pmnet_jax.layers import batch_norm, conv
 
 
 def base_pattern(num_neighbors: int, dilation: int) -> np.ndarray:
@@ -58,20 +58,42 @@ def upsample_flow(flow: jax.Array, factor: int, method: str = "bilinear") -> jax
 class PlaneFlowDecoder(nn.Module):
     """``D_theta``'s trunk: ``num_blocks`` Conv-BN-LeakyReLU blocks, densely connected (each
     sees the input and every earlier block's output). ``[B, H, W, C_in] -> [B, H, W, C_in +
-    num_blocks * width]`` (the concatenation the predictors read)."""
+    num_blocks * width]`` (the concatenation the predictors read).
+
+    The trunk is shared across levels, but what it is fed is not distributed alike at every
+    level (the guide ``gamma * F_1`` grows as ``gamma``, and the correlation of finer features
+    has other statistics), so one BatchNorm's running statistics would be a mixture that
+    normalises no level correctly in eval mode. With ``norm="per_level"`` the convolutions are
+    shared and each level ``norm_index`` has its own BatchNorm (``block{k}/bn{norm_index}``);
+    ``norm="shared"`` keeps one BatchNorm per block (``block{k}/bn``), the literal reading.
+    """
 
     width: int = 32
     num_blocks: int = 4
     negative_slope: float = 0.1
+    norm: str = "per_level"
 
     @nn.compact
-    def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
+    def __call__(self, x: jax.Array, train: bool = False, norm_index: int = 1) -> jax.Array:
         feats = [x]
         for k in range(self.num_blocks):
-            y = ConvBnLeakyReLU(self.width, 3, negative_slope=self.negative_slope, name=f"block{k}")(
-                jnp.concatenate(feats, axis=-1), train)
+            y = _DecoderBlock(self.width, self.negative_slope, name=f"block{k}")(
+                jnp.concatenate(feats, axis=-1), train, "bn" if self.norm == "shared" else f"bn{norm_index}")
             feats.append(y)
         return jnp.concatenate(feats, axis=-1)
+
+
+class _DecoderBlock(nn.Module):
+    """3x3 Conv (no bias) -> the BatchNorm named ``bn_name`` -> LeakyReLU: ``ConvBnLeakyReLU``
+    with a choice of BatchNorm, so one convolution can serve several normalisations."""
+
+    features: int
+    negative_slope: float
+
+    @nn.compact
+    def __call__(self, x: jax.Array, train: bool, bn_name: str) -> jax.Array:
+        x = conv(self.features, 3, padding=1, use_bias=False, name="conv")(x)
+        return nn.leaky_relu(batch_norm(train, name=bn_name)(x), self.negative_slope)
 
 
 class PlaneIndicator(nn.Module):
@@ -84,6 +106,8 @@ class PlaneIndicator(nn.Module):
       neighbour position.
     * ``C_l`` is the intra-view correlation (eq. 2) with radius ``R1``; the trunk ``D`` is
       shared across levels, which is why level 1 is given the base pattern as its flow input.
+      ``decoder_norm`` (``PlaneFlowDecoder.norm``): one BatchNorm per level (default) or one
+      shared by the three levels.
     * Both predictors are zero-initialised, so an untrained model samples exactly the fixed
       ring pattern ``gamma * base``.
     """
@@ -95,6 +119,7 @@ class PlaneIndicator(nn.Module):
     num_blocks: int = 4
     negative_slope: float = 0.1
     flow_upsample: str = "bilinear"
+    decoder_norm: str = "per_level"
 
     @nn.compact
     def __call__(self, ref_features: tuple[jax.Array, jax.Array, jax.Array], train: bool = False):
@@ -103,13 +128,13 @@ class PlaneIndicator(nn.Module):
         Returns ``(F_1, F_2, F_3)``, each ``[B, M, H_l, W_l, 2]`` in pixels of its level.
         """
         pattern = base_pattern(self.num_neighbors, self.base_dilation)
-        trunk = PlaneFlowDecoder(self.width, self.num_blocks, self.negative_slope, name="decoder")
+        trunk = PlaneFlowDecoder(self.width, self.num_blocks, self.negative_slope, self.decoder_norm, name="decoder")
         zeros = nn.initializers.zeros
         phi1 = ref_features[0]
         b, h, w, _ = phi1.shape
         base = fixed_flow(pattern, b, h, w, 1)
         corr = costs.intra_view_correlation(phi1, self.radius)
-        hidden = trunk(jnp.concatenate([corr, _to_channels(base)], axis=-1), train)
+        hidden = trunk(jnp.concatenate([corr, _to_channels(base)], axis=-1), train, 1)
         pred = conv(2 * self.num_neighbors, 3, kernel_init=zeros, name="predictor_coarse")(hidden)
         flows = [base + _from_channels(pred)]
         residual_head = conv(2, 3, kernel_init=zeros, name="predictor_residual")
@@ -117,6 +142,6 @@ class PlaneIndicator(nn.Module):
             gamma = 2 ** (level - 1)
             guide = gamma * upsample_flow(flows[0], gamma, self.flow_upsample)  # [B, M, H, W, 2]
             corr = costs.intra_view_correlation(phi, self.radius)
-            hidden = trunk(jnp.concatenate([corr, _to_channels(guide)], axis=-1), train)
+            hidden = trunk(jnp.concatenate([corr, _to_channels(guide)], axis=-1), train, level)
             flows.append(samplers.decode_plane_flow(guide, residual_head(hidden)))
         return tuple(flows)

@@ -1,0 +1,76 @@
+"""Shipped checkpoints: the npz export, ``pretrained:NAME`` resolution and evaluation defaults."""
+
+import jax
+import numpy as np
+import pytest
+
+from conftest import shared_path
+from ds_pmnet_jax import checkpoints
+from ds_pmnet_jax.evaluate import EvalConfig
+from ds_pmnet_jax.models.patchmatchnet import PatchmatchNetConfig
+
+
+def test_npz_export_round_trip_with_evaluation_defaults(tmp_path):
+    rng = np.random.default_rng(0)
+    variables = {"params": {"a": {"kernel": rng.normal(size=(3, 3, 2, 4)).astype(np.float32)},
+                            "b": {"bias": rng.normal(size=4).astype(np.float32)}},
+                 "batch_stats": {"a": {"bn": {"mean": rng.normal(size=4).astype(np.float32)}}}}
+    cfg = PatchmatchNetConfig()
+    ev = EvalConfig(model=cfg, num_views=3, height=64, width=80)
+    out = checkpoints.save_variables(tmp_path / "x", variables, cfg, npz=True, eval_config=ev)
+    assert sorted(p.name for p in out.iterdir()) == ["eval_config.json", "model_config.json", "variables.npz"]
+    loaded, model_config = checkpoints.load_variables(out)
+    assert model_config == cfg
+    assert jax.tree_util.tree_structure(loaded) == jax.tree_util.tree_structure(variables)
+    for a, b in zip(jax.tree_util.tree_leaves(loaded), jax.tree_util.tree_leaves(variables)):
+        np.testing.assert_array_equal(a, b)
+    assert checkpoints.eval_defaults(out) == ev
+    with pytest.raises(ValueError, match="already there"):
+        checkpoints.save_variables(out, variables, cfg, npz=True)
+    (out / "variables.npz").write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="variables.npz: cannot read the weights"):
+        checkpoints.load_variables(out)
+
+
+def test_unknown_pretrained_name_lists_the_known_ones():
+    with pytest.raises(ValueError, match="known: .*pretrained:patchmatchnet"):
+        checkpoints.resolve("pretrained:no_such_model")
+    assert str(checkpoints.resolve("some/folder")) == "some/folder"
+
+
+def test_pretrained_patchmatchnet_is_converted_once_into_the_cache(tmp_path, monkeypatch):
+    ckpt = shared_path("reference", "patchmatchnet", "model_000007.ckpt")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    monkeypatch.setenv("DS_PMNET_PATCHMATCHNET_CKPT", str(ckpt))
+    path = checkpoints.resolve("pretrained:patchmatchnet")
+    assert path == tmp_path / "ds_pmnet_jax" / "patchmatchnet"
+    variables, cfg = checkpoints.load_variables("pretrained:patchmatchnet")
+    assert isinstance(cfg, PatchmatchNetConfig)
+    assert sum(np.size(x) for x in jax.tree_util.tree_leaves(variables["params"])) == 221_925
+    ev = checkpoints.eval_defaults("pretrained:patchmatchnet")
+    assert ev.num_views == 5 and ev.fusion == "dtu" and ev.model == cfg
+    mtime = (path / "model_config.json").stat().st_mtime_ns
+    checkpoints.resolve("pretrained:patchmatchnet")  # cached: not converted again
+    assert (path / "model_config.json").stat().st_mtime_ns == mtime
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "empty"))
+    monkeypatch.setenv("DS_PMNET_PATCHMATCHNET_CKPT", str(tmp_path / "missing.ckpt"))
+    with pytest.raises(ValueError, match="DS_PMNET_PATCHMATCHNET_CKPT"):
+        checkpoints.resolve("pretrained:patchmatchnet")
+
+
+def test_unactionable_library_warnings_are_dropped_and_others_kept(caplog):
+    import logging
+
+    from absl import logging as absl_logging
+
+    from ds_pmnet_jax import quiet
+
+    quiet.silence_unactionable_warnings()
+    quiet.silence_unactionable_warnings()  # idempotent
+    assert sum(isinstance(f, quiet.UnactionableFilter) for f in logging.getLogger("absl").filters) == 1
+    with caplog.at_level(logging.WARNING, logger="absl"):
+        absl_logging.warning("Requested `tracked_metric`; did not provide metrics.")
+        absl_logging.warning("Given directory is read only=/x")
+        absl_logging.warning("something the user should read")
+    messages = [r.getMessage() for r in caplog.records]
+    assert messages == ["something the user should read"]

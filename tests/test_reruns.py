@@ -1,0 +1,249 @@
+"""Reruns of evaluate.py into one output folder (issue #14): scene-name clashes, a summary that
+keeps the scenes evaluated before, and cams whose depth line is ``DEPTH_MIN DEPTH_INTERVAL``.
+
+No network runs here: ``inference.make_predict_fn`` is replaced by a constant-depth predictor
+(every pixel at ``scale * (d_min + d_max) / 2`` of the reference's range, confidence 1), so the
+depth metrics have a closed form, computed below in numpy from the generator's exact GT.
+"""
+
+import csv
+import dataclasses
+import json
+import pathlib
+
+import numpy as np
+import pytest
+from conftest import REPO_ROOT
+
+from ds_pmnet_jax import checkpoints, evaluate, inference
+from ds_pmnet_jax.data import io, synthetic
+from ds_pmnet_jax.models.patchmatchnet import PatchmatchNetConfig
+
+CONFIG = str(REPO_ROOT / "configs" / "patchmatchnet_dtu.py")
+H, W = 32, 48
+CFG = evaluate.EvalConfig(model=PatchmatchNetConfig(), num_views=3, fuse=False, pictures=False,
+                          abs_thresholds=(0.5,))
+WEIGHTS = {"scale": np.float32(1.0)}  # the fake predictor's only "weight"
+
+
+def _constant_depth(variables, images, K, E, depth_range, key):
+    depth_range = np.asarray(depth_range, np.float32)
+    depth = np.asarray(variables["scale"], np.float32) * (depth_range[:, 0] + depth_range[:, 1]) / np.float32(2)
+    B = images.shape[0]
+    return {"depth": np.broadcast_to(depth[:, None, None], (B, H, W)).astype(np.float32),
+            "confidence": np.ones((B, H, W), np.float32)}
+
+
+@pytest.fixture
+def fake_predictor(monkeypatch):
+    monkeypatch.setattr(inference, "make_predict_fn",
+                        lambda model: inference.Predictor(model, ("depth", "confidence"), _constant_depth))
+
+
+def _scene(path: pathlib.Path, seed: int):
+    scene = synthetic.make_scene(synthetic.SceneConfig(height=H, width=W, num_views=3, seed=seed, supersample=1))
+    return synthetic.write_scene(scene, path), scene
+
+
+def _reference(scene, dmin=None, dmax=None, scale=1.0) -> dict:
+    """Pooled MAE and valid count of the constant-depth prediction, in numpy (float32 like the maps)."""
+    dmin = scene.depth_range[0] if dmin is None else dmin
+    dmax = scene.depth_range[1] if dmax is None else dmax
+    pred = np.float32(scale) * ((np.float32(dmin) + np.float32(dmax)) / np.float32(2))
+    gt = np.stack(scene.depths).astype(np.float64)
+    valid = np.isfinite(gt) & (gt > 0) & (gt >= np.float32(dmin)) & (gt <= np.float32(dmax))
+    return {"mae": float(np.abs(np.float64(pred) - gt[valid]).mean()), "num_valid": int(valid.sum())}
+
+
+def _summary(out: pathlib.Path) -> dict:
+    with open(out / "summary.csv") as f:
+        return {r["scene"]: r for r in csv.DictReader(f)}
+
+
+# --------------------------------------------------------------------------------------------
+# (B) scene folders of the same name
+# --------------------------------------------------------------------------------------------
+
+
+def test_same_scene_names_stop_evaluate_before_anything_is_loaded_or_written(tmp_path, monkeypatch, capsys):
+    a, _ = _scene(tmp_path / "a" / "scene_0000", 1)
+    b, _ = _scene(tmp_path / "b" / "scene_0000", 2)
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("weights loaded or a model built before the scene names were checked")
+
+    monkeypatch.setattr(inference, "init_variables", forbidden)
+    monkeypatch.setattr(inference, "make_predict_fn", forbidden)
+    monkeypatch.setattr(checkpoints, "load_variables", forbidden)
+    out = tmp_path / "out"
+    for weights in (["--init", "random"], ["--checkpoint", str(tmp_path / "nowhere")]):
+        rc = evaluate.main(["--config", CONFIG, *weights, "--scene", str(a), "--scene", str(b), "--out", str(out),
+                            "--no-progress"])
+        err = capsys.readouterr().err
+        assert rc == 2
+        assert f"scene folders {a} and {b} have the same name 'scene_0000'" in err, err
+        assert not out.exists()  # nothing computed or written
+    # The same folder twice, and twice through --root/--scenes.
+    assert evaluate.main(["--config", CONFIG, "--init", "random", "--scene", str(a), "--scene", str(a),
+                          "--out", str(out)]) == 2
+    assert f"scene folder {a} is given twice" in capsys.readouterr().err
+    assert evaluate.main(["--config", CONFIG, "--init", "random", "--root", str(tmp_path / "a"),
+                          "--scenes", "scene_0000,scene_0000", "--out", str(out)]) == 2
+    assert "is given twice" in capsys.readouterr().err
+    assert not out.exists()
+    # run() itself refuses, before creating the folder; and a path without a name of its own.
+    with pytest.raises(ValueError, match="have the same name 'scene_0000'"):
+        evaluate.run(CFG, WEIGHTS, [a, b], out, progress=False)
+    with pytest.raises(ValueError, match="has no name of its own"):
+        evaluate.run(CFG, WEIGHTS, [a / ".." / ".."], out, progress=False)
+    assert not out.exists()
+
+
+# --------------------------------------------------------------------------------------------
+# (C) the summary covers every current scene of the folder
+# --------------------------------------------------------------------------------------------
+
+
+def test_summary_keeps_earlier_scenes_and_a_rerun_replaces_its_row(tmp_path, fake_predictor):
+    a, scene_a = _scene(tmp_path / "data" / "scene_a", 1)
+    b, scene_b = _scene(tmp_path / "data" / "scene_b", 2)
+    out = tmp_path / "out"
+    logs = []
+    evaluate.run(CFG, WEIGHTS, [a], out, progress=False, log=logs.append)
+    result = evaluate.run(CFG, WEIGHTS, [b], out, progress=False, log=logs.append)
+    rows = _summary(out)
+    assert list(rows) == ["scene_b", "scene_a", "mean"]  # this run's scenes, then the earlier ones
+    assert [r["scene"] for r in result["rows"]] == ["scene_b", "scene_a"] and result["stale"] == []
+    for name, scene in (("scene_a", scene_a), ("scene_b", scene_b)):
+        ref = _reference(scene)
+        assert ref["num_valid"] > 1000
+        assert rows[name]["num_valid"] == str(ref["num_valid"])  # an int read back stays an int
+        np.testing.assert_allclose(float(rows[name]["mae"]), ref["mae"], rtol=1e-12)
+        assert (rows[name]["views"], rows[name]["done"], rows[name]["inferred"]) == ("3", "3", "3")
+    np.testing.assert_allclose(float(rows["mean"]["mae"]), (float(rows["scene_a"]["mae"]) +
+                                                            float(rows["scene_b"]["mae"])) / 2, rtol=1e-12)
+    md = (out / "summary.md").read_text().splitlines()
+    assert len(md) == 5 and md[2].startswith("| scene_b |") and md[3].startswith("| scene_a |")
+    assert "(with 1 scene(s) evaluated before)" in "\n".join(logs)
+
+    # A rerun of scene_a (one depth map removed: one view inferred) replaces its row, once.
+    (out / "scene_a" / "depth_est" / "00000001.pfm").unlink()
+    evaluate.run(CFG, WEIGHTS, [a], out, progress=False, log=logs.append)
+    rows = _summary(out)
+    assert list(rows) == ["scene_a", "scene_b", "mean"]
+    assert rows["scene_a"]["inferred"] == "1" and rows["scene_b"]["inferred"] == "3"
+    np.testing.assert_allclose(float(rows["scene_a"]["mae"]), _reference(scene_a)["mae"], rtol=1e-12)
+
+
+def test_summary_leaves_out_scenes_made_with_other_weights_or_config(tmp_path, fake_predictor):
+    a, scene_a = _scene(tmp_path / "data" / "scene_a", 1)
+    b, scene_b = _scene(tmp_path / "data" / "scene_b", 2)
+    out = tmp_path / "out"
+    logs = []
+    evaluate.run(CFG, WEIGHTS, [a], out, progress=False, log=logs.append)
+    # Other weights: scene_a's row is not comparable and is left out, by name.
+    other = {"scale": np.float32(1.25)}
+    result = evaluate.run(CFG, other, [b], out, progress=False, log=logs.append)
+    assert list(_summary(out)) == ["scene_b", "mean"] and result["stale"] == ["scene_a"]
+    assert any(line.startswith("summary: left out scene_a (") for line in logs)
+    np.testing.assert_allclose(float(_summary(out)["scene_b"]["mae"]), _reference(scene_b, scale=1.25)["mae"],
+                               rtol=1e-12)
+    # Back to the first weights (pictures and resuming change no number): scene_a is current again.
+    cfg = dataclasses.replace(CFG, pictures=True, skip_existing=False)
+    evaluate.run(cfg, WEIGHTS, [b], out, progress=False, log=logs.append)
+    rows = _summary(out)
+    assert list(rows) == ["scene_b", "scene_a", "mean"]
+    np.testing.assert_allclose(float(rows["scene_b"]["mae"]), _reference(scene_b)["mae"], rtol=1e-12)
+    # Another config (a threshold more): stale. A report without a row (an older version): stale.
+    cfg = dataclasses.replace(CFG, abs_thresholds=(0.5, 1.0))
+    report_path = out / "scene_b" / "report.json"
+    report = json.loads(report_path.read_text())
+    del report["row"]
+    report_path.write_text(json.dumps(report))
+    c, scene_c = _scene(tmp_path / "data" / "scene_c", 3)
+    result = evaluate.run(cfg, WEIGHTS, [c], out, progress=False, log=logs.append)
+    assert list(_summary(out)) == ["scene_c", "mean"] and result["stale"] == ["scene_a", "scene_b"]
+    assert "abs<1" in _summary(out)["scene_c"]
+
+
+# --------------------------------------------------------------------------------------------
+# (A) DEPTH_MIN DEPTH_INTERVAL cams through evaluate
+# --------------------------------------------------------------------------------------------
+
+
+def test_evaluate_reads_interval_cams_with_the_depth_line_setting(tmp_path, fake_predictor):
+    s, scene = _scene(tmp_path / "data" / "scene_i", 4)
+    # Rewrite the cams as DEPTH_MIN DEPTH_INTERVAL with 11 planes over 60 % of the GT's range, so a
+    # good part of the GT lies beyond the cams' max and must be left out of the metrics.
+    dmin, dmax = scene.depth_range
+    interval = float(np.round(0.6 * (dmax - dmin) / 10, 3))
+    top = dmin + interval * 10  # read_cam's max: min + interval * (num_depth - 1)
+    for v in range(3):
+        io.write_cam(s / "cams" / f"{v:08d}_cam.txt", scene.E[v], scene.K[v], dmin, top, depth_interval=interval)
+    ref = _reference(scene, dmin, top)
+    everything = _reference(scene)["num_valid"]
+    assert 0 < ref["num_valid"] < 0.9 * everything
+
+    # auto: each view fails to load, naming its cam file and the line; nothing is inferred.
+    result = evaluate.run(CFG, WEIGHTS, [s], tmp_path / "auto", progress=False, log=lambda m: None)
+    failures = result["results"]["scene_i"]["report"].failures
+    assert {f.view_id for f in failures} == {0, 1, 2}
+    assert all(f.file == str(s / "cams" / f"{f.view_id:08d}_cam.txt") and "line 12: ambiguous depth line" in
+               f.message for f in failures), failures
+
+    cfg = dataclasses.replace(CFG, depth_line="min_interval", num_depth=11)
+    out = tmp_path / "out"
+    evaluate.run(cfg, WEIGHTS, [s], out, progress=False, log=lambda m: None)
+    row = _summary(out)["scene_i"]
+    assert row["done"] == "3"
+    # The metrics mask the GT with the cams' range (the output cams are MIN MAX, read as such).
+    assert row["num_valid"] == str(ref["num_valid"])
+    np.testing.assert_allclose(float(row["mae"]), ref["mae"], rtol=1e-12)
+    cam = io.read_cam(inference.view_output_paths(out / "scene_i", 0)["cam"], convention="min_max")
+    assert (cam.depth_min, cam.depth_max) == (dmin, top)
+    with pytest.raises(ValueError, match=r"EvalConfig.depth_line must be one of \('auto', 'min_max', 'min_interval'\)"):
+        evaluate.EvalConfig(depth_line="interval")
+
+
+def test_ctrl_c_in_evaluate_ends_with_one_line_and_how_to_resume(tmp_path, monkeypatch, capsys):
+    """Ctrl-C prints what is done and how to resume, not a traceback, and exits 130."""
+    import ds_pmnet_jax.evaluate as evaluate_mod
+
+    scene = tmp_path / "scene_a"
+    (scene / "images").mkdir(parents=True)
+    (scene / "pair.txt").write_text("0\n")
+    out = tmp_path / "out"
+    (out / "scene_a" / "depth_est").mkdir(parents=True)
+    for i in range(3):
+        (out / "scene_a" / "depth_est" / f"{i:08d}.pfm").write_bytes(b"")
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(evaluate_mod, "run", interrupted)
+    monkeypatch.setattr(evaluate_mod.inference, "init_variables", lambda *a, **k: {})
+    config = tmp_path / "cfg.py"
+    config.write_text("from ds_pmnet_jax.evaluate import EvalConfig\n\ndef get_config():\n    return EvalConfig()\n")
+    code = evaluate_mod.main(["--config", str(config), "--init", "random", "--scene", str(scene), "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 130
+    assert "interrupted: 3 depth maps on disk" in err and "run the same command again to resume" in err
+    assert "Traceback" not in err
+
+
+def test_an_existing_file_as_output_folder_is_a_clear_error(tmp_path, capsys):
+    from ds_pmnet_jax import convert
+    from ds_pmnet_jax import train as train_lib
+
+    taken = tmp_path / "a_file"
+    taken.write_text("keep me\n")
+    scene = tmp_path / "scene_a"
+    scene.mkdir()
+    code = evaluate.main(["--config", CONFIG, "--init", "random", "--scene", str(scene), "--out", str(taken)])
+    assert code == 2 and f"--out {taken}: an existing file, not a folder" in capsys.readouterr().err
+    assert convert.main([str(tmp_path / "x.ckpt"), str(taken)]) == 1
+    assert f"output folder {taken}: an existing file" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_info:
+        train_lib.main(["--config", str(REPO_ROOT / "configs" / "synthetic_cpu.py"), "--workdir", str(taken)])
+    assert exit_info.value.code == 2 and f"--workdir {taken}: an existing file" in capsys.readouterr().err
+    assert taken.read_text() == "keep me\n"

@@ -1,0 +1,55 @@
+"""The shipped DS-PMNet weights (``pretrained:ds_pmnet``) keep their measured accuracy on held-out
+real frames, and ``evaluate.py`` runs them by name without a config.
+
+The figures are those of the model card (README), measured with::
+
+    python scripts/real_frames_report.py --scene ../shared/data/dvmvs_hololens --ids 65-83 \\
+        --prior-ids 0-59 --num-views 5 ds_pmnet=pretrained:ds_pmnet --json report.json
+
+A broken loader, or a model change that breaks the weights, fails here.
+"""
+
+import importlib.util
+import json
+
+import numpy as np
+
+from conftest import REPO_ROOT, shared_path
+from ds_pmnet_jax import checkpoints, evaluate
+from ds_pmnet_jax.models.ds_pmnet import DSPMNetConfig
+
+# AbsRel per reference frame (sources from frames 65-83, 5 views, 536 x 360, seed 0).
+MEASURED_ABSREL = {65: 0.1610, 74: 0.1148, 83: 0.0470}
+
+
+def _report_module():
+    spec = importlib.util.spec_from_file_location("real_frames_report", REPO_ROOT / "scripts" / "real_frames_report.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_shipped_ds_pmnet_keeps_its_measured_accuracy_on_real_frames():
+    scene = shared_path("data", "dvmvs_hololens")
+    _, model_config = checkpoints.load_variables("pretrained:ds_pmnet")
+    assert isinstance(model_config, DSPMNetConfig)
+    rows, calibration = _report_module().evaluate_model("pretrained:ds_pmnet", scene, "65-83", 5,
+                                                        refs=set(MEASURED_ABSREL))
+    assert sorted(r["ref_id"] for r in rows) == sorted(MEASURED_ABSREL)
+    for r in rows:
+        assert r["absrel"] <= 1.1 * MEASURED_ABSREL[r["ref_id"]], (r["ref_id"], r["absrel"])
+    prob, hit = calibration
+    assert prob.shape == hit.shape and 0.0 <= prob.min() and prob.max() <= 1.0
+
+
+def test_evaluate_runs_the_shipped_model_by_name_without_a_config(tmp_path, capsys):
+    scene = shared_path("data", "dvmvs_hololens")
+    out = tmp_path / "out"
+    code = evaluate.main(["--checkpoint", "pretrained:ds_pmnet", "--scene", str(scene), "--out", str(out),
+                          "--views", "74", "--no-progress", "fuse=False", "pictures=False"])
+    assert code == 0, capsys.readouterr()
+    # Sources from the whole scene here (pair.txt), GT masked to the view's range: near the
+    # held-out figure, not equal to it.
+    absrel = json.loads((out / "dvmvs_hololens" / "metrics.json").read_text())["per_view"]["74"]["absrel"]
+    assert np.isfinite(absrel) and absrel < 1.5 * MEASURED_ABSREL[74]
+    assert (out / "dvmvs_hololens" / "depth_est" / "00000074.pfm").is_file()

@@ -1,0 +1,109 @@
+"""The synthetic testbed (configs/synthetic_testbed.py): its coarse search is posed like DTU's.
+
+The 1/8-scale epipolar segment of a reference pixel over the depth range, to its best source,
+is measured on the testbed's rig and on the real DTU scan24 cameras (../shared), and printed.
+"""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from conftest import REPO_ROOT, shared_path
+from ds_pmnet_jax import geometry
+from ds_pmnet_jax.config import load_config
+from ds_pmnet_jax.data import io, synthetic
+
+
+def _median_segments(K, E, depth_ranges, pairs, width, height):
+    """Per reference view: the median over a grid of its pixels of the 1/8-scale segment length
+    to the best source, in 1/8-scale pixels."""
+    w8, h8 = width / 8, height / 8
+    pixels = (geometry.pixel_grid(8, 8, dtype=np.float64).reshape(-1, 2) + 0.5) * np.array([w8 / 8, h8 / 8])
+    out = []
+    for ref, sources in pairs:
+        src = sources[0][0]
+        lengths = geometry.epipolar_segment_lengths(
+            geometry.intrinsics_at_level(np.asarray(K[ref], np.float64), 1), np.asarray(E[ref], np.float64),
+            geometry.intrinsics_at_level(np.asarray(K[src], np.float64), 1), np.asarray(E[src], np.float64),
+            depth_ranges[ref], pixels)
+        out.append(float(np.median(lengths)))
+    return np.asarray(out)
+
+
+def _testbed_segments(syn):
+    scene_cfg = dataclasses.replace(syn.scene_config(), supersample=1)  # geometry only
+    segs = []
+    for k in range(3):
+        scene = synthetic.make_scene(dataclasses.replace(scene_cfg, seed=synthetic.scene_seed(syn.seed, k)))
+        segs.append(_median_segments(scene.K, scene.E, [scene.depth_range] * len(scene.E), scene.pairs,
+                                     syn.width, syn.height))
+    return np.concatenate(segs)
+
+
+def test_epipolar_segment_closed_form():
+    """A pure sideways baseline b: the segment is f b (1/d_min - 1/d_max) pixels long."""
+    K = np.array([[100.0, 0, 40], [0, 100.0, 30], [0, 0, 1]])
+    E_src = np.eye(4)
+    E_src[0, 3] = -0.5
+    lengths = geometry.epipolar_segment_lengths(K, np.eye(4), K, E_src, (2.0, 8.0),
+                                                np.array([[10.0, 5.0], [40.0, 30.0]]))
+    np.testing.assert_allclose(lengths, 100.0 * 0.5 * (1 / 2.0 - 1 / 8.0), rtol=1e-12)
+
+
+def test_testbed_coarse_segment_is_within_dtu_range():
+    root = shared_path("data", "dtu_scan24")
+    cams = [io.read_cam(root / "cams" / f"{i:08d}_cam.txt") for i in range(49)]
+    dtu = _median_segments([c.intrinsic for c in cams], [c.extrinsic for c in cams],
+                           [(c.depth_min, c.depth_max) for c in cams], io.read_pair(root / "pair.txt"), 800, 600)
+    dtu_frac = dtu / (800 / 8)
+    testbed = load_config(REPO_ROOT / "configs" / "synthetic_testbed.py").data.synthetic
+    old = load_config(REPO_ROOT / "configs" / "synthetic_cpu.py").data.synthetic
+    ours, before = _testbed_segments(testbed), _testbed_segments(old)
+    ours_frac, before_frac = ours / (testbed.width / 8), before / (old.width / 8)
+    print(f"\n1/8-scale epipolar segment (median per view; px, fraction of the 1/8 width):"
+          f"\n  DTU scan24 800x600:         {np.median(dtu):5.1f} px [{dtu.min():.1f}, {dtu.max():.1f}]"
+          f"  {np.median(dtu_frac):.3f} [{dtu_frac.min():.3f}, {dtu_frac.max():.3f}]"
+          f"\n  testbed {testbed.height}x{testbed.width}:          {np.median(ours):5.1f} px [{ours.min():.1f}, "
+          f"{ours.max():.1f}]  {np.median(ours_frac):.3f} [{ours_frac.min():.3f}, {ours_frac.max():.3f}]"
+          f"\n  synthetic_cpu {old.height}x{old.width}:    {np.median(before):5.1f} px [{before.min():.1f}, "
+          f"{before.max():.1f}]  {np.median(before_frac):.3f} [{before_frac.min():.3f}, {before_frac.max():.3f}]")
+    assert 26.0 < np.median(dtu) < 31.0  # the figure the testbed is matched to
+    assert dtu_frac.min() <= np.median(ours_frac) <= dtu_frac.max()
+    # Twice the old rig's pixels per hypothesis at least (48 hypotheses at level 1).
+    assert np.median(ours) >= 2 * np.median(before)
+    assert not dtu_frac.min() <= np.median(before_frac) <= dtu_frac.max()
+
+
+def test_testbed_scenes_vary_in_exposure_and_hold_out_their_validation_scenes():
+    syn = load_config(REPO_ROOT / "configs" / "synthetic_testbed.py").data.synthetic
+    assert syn.num_train_scenes >= 100 and syn.num_val_scenes >= 8
+    cfg = dataclasses.replace(syn.scene_config(), supersample=1, seed=synthetic.scene_seed(syn.seed, 0))
+    plain = synthetic.make_scene(dataclasses.replace(cfg, exposure_jitter=0.0))
+    jittered = synthetic.make_scene(cfg)
+    # The same content and cameras; each view's brightness scaled by its own gain within +-25 %.
+    np.testing.assert_array_equal(plain.depths, jittered.depths)
+    lit = plain.images.astype(np.float64).reshape(len(plain.E), -1)
+    ratio = jittered.images.astype(np.float64).reshape(len(plain.E), -1).sum(1) / lit.sum(1)
+    assert np.all(ratio > np.exp(-0.25) - 0.02) and np.all(ratio < np.exp(0.25) + 0.02)
+    assert np.ptp(ratio) > 0.05
+    train_seeds = {synthetic.scene_seed(syn.seed, k) for k in range(syn.num_train_scenes)}
+    val_seeds = {synthetic.scene_seed(syn.seed + 1, k) for k in range(syn.num_val_scenes)}
+    assert not train_seeds & val_seeds
+
+
+def test_a_changed_generator_setting_is_not_served_old_scenes(tmp_path):
+    from ds_pmnet_jax import train as train_lib
+
+    cfg = load_config(REPO_ROOT / "configs" / "synthetic_testbed.py",
+                      ["data.synthetic.num_train_scenes=1", "data.synthetic.num_val_scenes=0",
+                       "data.synthetic.height=32", "data.synthetic.width=40", "data.synthetic.num_views=3",
+                       "data.synthetic.supersample=1"])
+    train_lib._generate_synthetic(tmp_path, cfg, progress=False)
+    train_lib._generate_synthetic(tmp_path, cfg, progress=False)  # the same settings: reused
+    changed = load_config(REPO_ROOT / "configs" / "synthetic_testbed.py",
+                          ["data.synthetic.num_train_scenes=1", "data.synthetic.num_val_scenes=0",
+                           "data.synthetic.height=32", "data.synthetic.width=40", "data.synthetic.num_views=3",
+                           "data.synthetic.supersample=1", "data.synthetic.view_spacing_deg=5.0"])
+    with pytest.raises(ValueError, match="view_spacing_deg"):
+        train_lib._generate_synthetic(tmp_path, changed, progress=False)
