@@ -51,6 +51,9 @@ BASELINE_SAMPLERS = ["model.propagation=fixed", "model.perturbation=uniform"]
 # rounding noise alone, differently for every reduction order. With eps = 1e-3 the update is
 # smooth in g and two reduction orders can be compared to 1e-5.
 SMOOTH_ADAM = ["optim.eps=1e-3"]
+# ... and L_depth in the data's units: in depth-range units the synthetic scenes' gradients are
+# ~80 times larger, which makes eps = 1e-3 small again (the layouts then differ by rounding).
+DATA_UNITS_LOSS = ["loss.depth_units=dataset"]
 H, W, V = 32, 40, 3
 
 
@@ -88,7 +91,7 @@ def _max_abs_diff(a, b) -> float:
 @pytest.fixture(scope="module")
 def tiny():
     assert jax.device_count() == 2, "conftest sets JAX_NUM_CPU_DEVICES=2 before JAX starts"
-    cfg = config_lib.load_config(SYNTHETIC_CPU, TINY_MODEL + BASELINE_SAMPLERS + SMOOTH_ADAM)
+    cfg = config_lib.load_config(SYNTHETIC_CPU, TINY_MODEL + BASELINE_SAMPLERS + SMOOTH_ADAM + DATA_UNITS_LOSS)
     model = DSPMNet(cfg.model)
     tx = training.make_optimizer(cfg.optim, steps_per_epoch=10)
     schedule = training.piecewise_schedule(cfg.optim.learning_rate, 10, cfg.optim.decay_epochs, cfg.optim.decay_factor)
