@@ -92,19 +92,22 @@ def main(argv=None) -> int:
             continue
         rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
         print(f"done {size}", file=sys.stderr)
-    print("| model | input (WxH, views) | params | compile (s) | forward (s) | peak RSS (MiB) | forward / torch PMNet 800x600 | RSS / torch PMNet 800x600 |")
+    print("| model | input (WxH, views) | params | compile (s) | forward (s) | peak RSS (MiB) "
+          "| forward / torch PMNet 800x600 | RSS / torch PMNet 800x600 |")
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         ratio_t = f"{r['forward_s'] / ref['median_s']:.2f}x" if ref else "-"
         ratio_m = f"{r['peak_rss_mib'] / ref['peak_rss_MiB']:.2f}x" if ref else "-"
-        print(f"| {r['model']} | {r['size']}, {r['views']} | {r['params']:,} | {r['compile_s']:.1f} | {r['forward_s']:.2f} | "
+        print(f"| {r['model']} | {r['size']}, {r['views']} | {r['params']:,} | {r['compile_s']:.1f} | "
+              f"{r['forward_s']:.2f} | "
               f"{r['peak_rss_mib']:.0f} | {ratio_t} | {ratio_m} |")
     base = [r for r in rows if r["model"] == "patchmatchnet"]
     if base:
         for r in rows:
             if r["model"] == "ds_pmnet":
                 print(f"DS-PMNet {r['size']}: forward {r['forward_s'] / base[0]['forward_s']:.2f}x and peak RSS "
-                      f"{r['peak_rss_mib'] / base[0]['peak_rss_mib']:.2f}x our PatchmatchNet port at {base[0]['size']} (same run)")
+                      f"{r['peak_rss_mib'] / base[0]['peak_rss_mib']:.2f}x our PatchmatchNet port at "
+                      f"{base[0]['size']} (same run)")
     if ref:
         print(f"\nReference (official PatchmatchNet, torch, 2 threads, 800x600, 5 views): {ref['median_s']:.2f} s, "
               f"{ref['peak_rss_MiB']:.0f} MiB.")

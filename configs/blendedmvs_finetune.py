@@ -1,4 +1,4 @@
-"""DS-PMNet fine-tuned on BlendedMVS from a DTU run (paper §Implementation, DESIGN.md §7).
+"""DS-PMNet fine-tuned on BlendedMVS from a DTU run (paper §Implementation, docs/design.md §7).
 
 10 epochs, learning rate 2e-4, 576 x 768 (the low-res release's native size), N = 6 views,
 batch 1, starting from the params and batch_stats of a DTU training workdir (its latest
@@ -11,8 +11,15 @@ recipe's matcher/network ratio of 1/100.
         data.train_list=/data/BlendedMVS/training_list.txt data.val_list=/data/BlendedMVS/validation_list.txt
 """
 
-from ds_pmnet_jax.experiment import (CheckpointConfig, DataConfig, ExperimentConfig, LossConfig, OptimConfig,
-                                     TrainConfig, ValConfig)
+from ds_pmnet_jax.experiment import (
+    CheckpointConfig,
+    DataConfig,
+    ExperimentConfig,
+    LossConfig,
+    OptimConfig,
+    TrainConfig,
+    ValConfig,
+)
 from ds_pmnet_jax.models.ds_pmnet import DSPMNetConfig
 
 

@@ -1,4 +1,4 @@
-"""DS-PMNet on DTU, the paper's training recipe (DESIGN.md §7).
+"""DS-PMNet on DTU, the paper's training recipe (docs/design.md §7).
 
 Adam, learning rate 1e-3 (the probabilistic matcher's 1e-5, decayed alike), x0.2 at epochs 5, 9
 and 13, 16 epochs, 512 x 640 images, N = 6 views (the reference and its 5 best pair.txt
@@ -21,8 +21,15 @@ On several hosts add ``--coordinator_address HOST:PORT --num_processes N --proce
 ``optim.batch_size`` and scale the rates yourself).
 """
 
-from ds_pmnet_jax.experiment import (CheckpointConfig, DataConfig, ExperimentConfig, LossConfig, OptimConfig,
-                                     TrainConfig, ValConfig)
+from ds_pmnet_jax.experiment import (
+    CheckpointConfig,
+    DataConfig,
+    ExperimentConfig,
+    LossConfig,
+    OptimConfig,
+    TrainConfig,
+    ValConfig,
+)
 from ds_pmnet_jax.models.ds_pmnet import DSPMNetConfig
 
 

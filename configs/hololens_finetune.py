@@ -17,8 +17,15 @@ give 30 steps an epoch. L_depth in depth-range units (``loss.depth_units=range``
 frames' ranges span 642-8746 mm, so an error is weighed by the range of its own frame.
 """
 
-from ds_pmnet_jax.experiment import (CheckpointConfig, DataConfig, ExperimentConfig, LossConfig, OptimConfig,
-                                     TrainConfig, ValConfig)
+from ds_pmnet_jax.experiment import (
+    CheckpointConfig,
+    DataConfig,
+    ExperimentConfig,
+    LossConfig,
+    OptimConfig,
+    TrainConfig,
+    ValConfig,
+)
 from ds_pmnet_jax.models.ds_pmnet import DSPMNetConfig
 
 HOLOLENS = "../shared/data/dvmvs_hololens"

@@ -21,8 +21,15 @@ For a shorter run use fewer scenes (``data.synthetic.num_train_scenes``) or a ha
     python train.py --config configs/synthetic_cpu.py --workdir /tmp/x train.num_steps=20   # smoke run
 """
 
-from ds_pmnet_jax.experiment import (CheckpointConfig, DataConfig, ExperimentConfig, OptimConfig, SyntheticConfig,
-                                     TrainConfig, ValConfig)
+from ds_pmnet_jax.experiment import (
+    CheckpointConfig,
+    DataConfig,
+    ExperimentConfig,
+    OptimConfig,
+    SyntheticConfig,
+    TrainConfig,
+    ValConfig,
+)
 from ds_pmnet_jax.models.ds_pmnet import DSPMNetConfig
 
 

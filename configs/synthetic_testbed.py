@@ -21,8 +21,16 @@ does not depend on the scene unit.
     python scripts/testbed_report.py runs/testbed_*     # with the constant and per-pixel priors
 """
 
-from ds_pmnet_jax.experiment import (CheckpointConfig, DataConfig, ExperimentConfig, LossConfig, OptimConfig,
-                                     SyntheticConfig, TrainConfig, ValConfig)
+from ds_pmnet_jax.experiment import (
+    CheckpointConfig,
+    DataConfig,
+    ExperimentConfig,
+    LossConfig,
+    OptimConfig,
+    SyntheticConfig,
+    TrainConfig,
+    ValConfig,
+)
 from ds_pmnet_jax.models.ds_pmnet import DSPMNetConfig
 
 

@@ -89,7 +89,8 @@ def resolve(spec) -> pathlib.Path:
         if not (out / MODEL_CONFIG).is_file():
             source = pathlib.Path(os.environ.get("DS_PMNET_PATCHMATCHNET_CKPT", _OFFICIAL_PATCHMATCHNET))
             if not source.is_file():
-                raise ValueError(f"pretrained:patchmatchnet: {source} not found; set DS_PMNET_PATCHMATCHNET_CKPT to the "
+                raise ValueError(f"pretrained:patchmatchnet: {source} not found; set DS_PMNET_PATCHMATCHNET_CKPT "
+                                 "to the "
                                  "official model_000007.ckpt (github.com/FangjinhuaWang/PatchmatchNet, MIT)")
             from ds_pmnet_jax import convert
             from ds_pmnet_jax.evaluate import EvalConfig
@@ -375,7 +376,8 @@ def summarize_merge(report: dict, max_names: int = 12) -> str:
 
     lines = [f"loaded {len(report['loaded'])} arrays: {by_module(report['loaded'])}"]
     if report["shape_mismatch"]:
-        lines.append(f"not loaded, shape differs ({len(report['shape_mismatch'])}): {listing(report['shape_mismatch'])}")
+        mismatch = report["shape_mismatch"]
+        lines.append(f"not loaded, shape differs ({len(mismatch)}): {listing(mismatch)}")
     lines.append(f"kept as initialised ({len(report['not_in_source'])}): {by_module(report['not_in_source'])}")
     if report["unused"]:
         lines.append(f"in the checkpoint but not in the model ({len(report['unused'])}): {by_module(report['unused'])}")

@@ -16,7 +16,8 @@ import dataclasses
 import importlib.util
 import json
 import pathlib
-from typing import Any, Iterable
+from collections.abc import Iterable
+from typing import Any
 
 
 def load_config(path: str | pathlib.Path, overrides: Iterable[str] = ()) -> Any:

@@ -35,8 +35,8 @@ import numpy as np
 
 from ds_pmnet_jax import checkpoints
 from ds_pmnet_jax import config as config_lib
-from ds_pmnet_jax.models.patchmatchnet import PatchmatchNetConfig, params_from_state_dict
 from ds_pmnet_jax.data import io
+from ds_pmnet_jax.models.patchmatchnet import PatchmatchNetConfig, params_from_state_dict
 from ds_pmnet_jax.torch_ckpt import load_state_dict
 
 __all__ = ["read_state_dict", "model_config_from", "convert", "count_parameters", "main"]
@@ -112,7 +112,8 @@ def main(argv=None) -> int:
             model_config = model_config_from(config_lib.load_config(args.config, args.overrides))
         else:
             # Overrides address the model config itself here.
-            model_config = config_lib.apply_overrides(PatchmatchNetConfig(), [i.removeprefix("model.") for i in args.overrides])
+            model_config = config_lib.apply_overrides(PatchmatchNetConfig(),
+                                                      [i.removeprefix("model.") for i in args.overrides])
         result = convert(args.ckpt, args.out, model_config, overwrite=args.overwrite)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)

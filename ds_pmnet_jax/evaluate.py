@@ -43,7 +43,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from ds_pmnet_jax import checkpoints, fusion, inference, metrics, quiet, torch_rng
+from ds_pmnet_jax import checkpoints, fusion, inference, metrics, quiet, runtime, torch_rng
 from ds_pmnet_jax import config as config_lib
 from ds_pmnet_jax.data import io, layouts
 from ds_pmnet_jax.models.patchmatchnet import PatchmatchNetConfig
@@ -431,6 +431,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--width", type=int, default=None)
     p.add_argument("--views", default=None, help="comma-separated reference view ids (default: all)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--compilation-cache", default=None, metavar="DIR",
+                   help="the persistent compilation cache, so a second run skips most compiling (default: "
+                        "$DS_PMNET_CACHE_DIR or ~/.cache/ds_pmnet_jax/jax_compilation_cache; '' turns it off)")
     p.add_argument("overrides", nargs="*", help="config overrides, dotted.path=value")
     return p
 
@@ -438,6 +441,7 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     quiet.silence_unactionable_warnings()
+    runtime.enable_compilation_cache(args.compilation_cache)
     if args.scenes is not None and args.root is None:
         print("error: --scenes needs --root", file=sys.stderr)
         return 2

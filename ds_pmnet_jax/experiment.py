@@ -192,7 +192,7 @@ class OptimConfig:
 
 @dataclasses.dataclass(frozen=True)
 class LossConfig:
-    """``L = lambda_depth L_depth + lambda_nll L_NLL`` (DESIGN.md §7); sigma1 is the model's.
+    """``L = lambda_depth L_depth + lambda_nll L_NLL`` (docs/design.md §7); sigma1 is the model's.
 
     Attributes:
       lambda_depth, lambda_nll: the weights.
@@ -283,20 +283,28 @@ class TrainConfig:
       init_from: a checkpoint (an export or a training workdir, read by
         ``ds_pmnet_jax.checkpoints.load_variables``) whose params and batch_stats start a new
         run (fine-tuning). Ignored when the workdir already has a checkpoint (resume wins).
-      compilation_cache_dir: a persistent JAX compilation cache folder ("" = none), so a
-        restarted run does not compile again.
+      compilation_cache_dir: the persistent JAX compilation cache, so a restarted run does not
+        compile again: ``"default"`` (``$DS_PMNET_CACHE_DIR`` or
+        ``~/.cache/ds_pmnet_jax/jax_compilation_cache``, ``runtime.enable_compilation_cache``),
+        a folder, or "" (none).
       init_modules: load only these top-level modules of ``init_from`` (e.g. ``("feature",)``
         to start the PatchmatchNet port from the official feature trunk alone, as DS-PMNet is);
         empty: everything (exactly, for a checkpoint of the same model; what matches by path and
         shape, for another model).
+      xla_flags: XLA options for the training process, space-separated, added to ``XLA_FLAGS``
+        before JAX starts (``runtime.add_xla_flags``: one the user set in ``XLA_FLAGS`` wins, one
+        this jaxlib does not know is skipped). The default turns off XLA:CPU's YNNPACK fusions,
+        whose elementwise-and-reduce kernels are slow on the gradients' small-channel volumes;
+        "" keeps XLA's defaults. The computed function does not change.
     """
 
     num_steps: int = 0
     log_every_steps: int = 10
     progress: bool = True
     init_from: str = ""
-    compilation_cache_dir: str = ""
+    compilation_cache_dir: str = "default"
     init_modules: tuple = ()
+    xla_flags: str = "--xla_cpu_experimental_ynn_fusion_type="
 
 
 @dataclasses.dataclass(frozen=True)

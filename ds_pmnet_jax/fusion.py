@@ -22,7 +22,7 @@ The same float dtypes as the official code are used where they decide a threshol
 depths, float32 reprojected coordinates and depths, float64 geometry), so masks agree with the
 official ones except for pixels within rounding of a threshold.
 
-Conventions (DESIGN.md §1): ``K`` 3x3 **for the depth map's resolution** (callers scale it when
+Conventions (docs/design.md §1): ``K`` 3x3 **for the depth map's resolution** (callers scale it when
 the depth map is smaller than the image, e.g. with ``geometry.scale_intrinsics``), ``E`` 4x4
 world->camera, pixel centres at integer ``(x, y)``. Depths are camera-z in scene units (mm for
 DTU); 0 marks an invalid pixel (it can never be consistent).

@@ -1,6 +1,6 @@
 """Camera geometry, depth parameterisation and depth-hypothesis warping (pure; numpy or JAX).
 
-Conventions (DESIGN.md §1, used everywhere in the package):
+Conventions (docs/design.md §1, used everywhere in the package):
 
 * ``K`` is the 3x3 intrinsic matrix for the image as stored; ``E`` is the 4x4 world->camera
   extrinsic, ``x_cam = R @ X_world + t``; ``pixel = K @ x_cam / z`` with x right, y down and

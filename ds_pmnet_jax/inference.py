@@ -34,7 +34,8 @@ import math
 import os
 import pathlib
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -100,9 +101,18 @@ class Predictor:
     model_config: Any
     outputs: tuple[str, ...]
     fn: Callable
+    # Input shapes this predictor has compiled for (to say "compiling..." before a new one).
+    shapes_seen: set = dataclasses.field(default_factory=set, compare=False, repr=False)
 
     def __call__(self, variables, images, K, E, depth_range, key) -> dict:
         return self.fn(variables, images, K, E, depth_range, key)
+
+    def compiles_for(self, images) -> bool:
+        """Whether a call with ``images`` of this shape will compile first (and records it)."""
+        shape = tuple(np.shape(images))
+        new = shape not in self.shapes_seen
+        self.shapes_seen.add(shape)
+        return new
 
 
 def make_predict_fn(model_config) -> Predictor:
@@ -561,7 +571,8 @@ def _write_pictures(paths: dict, maps: dict, depth_range, sample: dict | None, e
         path = paths[f"picture_{name}"]
         if only_missing and path.is_file():
             continue
-        _atomic(path, lambda p, rgb=make(): viz.save_png(p, rgb))
+        rgb = make()
+        _atomic(path, lambda p, rgb=rgb: viz.save_png(p, rgb))
         written.append(name)
     return written
 
@@ -630,7 +641,11 @@ def infer_scene(predict: Predictor, variables, dataset_or_scene_dir, *, num_view
     for vid in bar:
         paths = view_output_paths(out_dir, vid)
         has_mask = reader.mask_path(vid).is_file()
-        if skip_existing and all(p.is_file() for p in _network_files(paths, predict.outputs, has_mask)):
+        files = _network_files(paths, predict.outputs, has_mask)
+        damaged = [why for f in files if f.suffix == ".pfm" and f.is_file() and (why := io.pfm_problem(f))]
+        for why in damaged:  # another program's or a disk's damage: recompute, never keep it
+            log(f"{reader.name} view {vid}: a damaged output, computed again: {why}")
+        if skip_existing and not damaged and all(p.is_file() for p in files):
             report.skipped.append(vid)
             if pictures:
                 _render_missing_pictures(reader, vid, paths, predict.outputs, report, error_max)
@@ -649,6 +664,9 @@ def infer_scene(predict: Predictor, variables, dataset_or_scene_dir, *, num_view
             t0 = time.perf_counter()
             randomness = jax.random.fold_in(key, vid) if draws is None else \
                 draws(position[vid], *sample["images"].shape[1:3])
+            if predict.compiles_for(sample["images"][None]):
+                v, h, w = sample["images"].shape[:3]
+                log(f"{reader.name} view {vid}: compiling the model for {w}x{h} with {v} views...")
             out = predict(variables, sample["images"][None], sample["K"][None], sample["E"][None],
                           sample["depth_range"][None], randomness)
             maps = {k: np.asarray(v[0]) for k, v in out.items()}  # blocks until computed

@@ -66,7 +66,8 @@ class Conv3d(nn.Module):
 
     With stride and dilation 1 along D and "same" depth padding (``kD // 2``, odd ``kD``), the
     depth taps are folded into the channels and the work is one 2D convolution over
-    ``[B * D, H, W, kD * C_in]``. It is exactly the same function, and on XLA:CPU it is 5-8x
+    ``[B * D, H, W, kD * C_in]``; a 1x1x1 kernel (stride 1, no padding) is a matrix product
+    over the channels. It is exactly the same function, and on XLA:CPU it is 5-8x
     faster than a native 3D convolution, forward and backward. ``depth_block = b > 1`` makes
     one 2D convolution compute ``b`` depth planes at once (:func:`_depth_folded_conv3d`; ``b``
     is cut down to a divisor of D): the same function again, faster for inference with few
@@ -90,9 +91,16 @@ class Conv3d(nn.Module):
         init = self.kernel_init if self.kernel_init is not None else torch_kernel_init
         kernel = self.param("kernel", init, (kd, kh, kw, cin, self.features))
         pad_d = self.padding[0]
+        pointwise = ((kd, kh, kw) == (1, 1, 1) and tuple(self.strides) == (1, 1, 1)
+                     and all(tuple(p) == (0, 0) for p in self.padding))
         foldable = (self.strides[0] == 1 and self.kernel_dilation[0] == 1 and kd % 2 == 1
                     and pad_d == (kd // 2, kd // 2))
-        if foldable:
+        if pointwise:
+            # A matrix product over the channels: XLA:CPU computes the kernel gradient of a 1x1
+            # convolution as a convolution over the whole volume, a slow generic loop, while
+            # both gradients of a product are products.
+            y = jnp.dot(x, kernel[0, 0, 0].astype(x.dtype))
+        elif foldable:
             y = _depth_folded_conv3d(x, kernel.astype(x.dtype), self.strides[1:], tuple(self.padding[1:]),
                                      self.kernel_dilation[1:], self.depth_block)
         else:

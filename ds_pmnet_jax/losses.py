@@ -1,4 +1,4 @@
-"""DS-PMNet's training loss (paper §Loss, DESIGN.md §7).
+"""DS-PMNet's training loss (paper §Loss, docs/design.md §7).
 
 ``L = lambda1 L_depth + lambda2 L_NLL`` with
 

@@ -4,8 +4,12 @@ from __future__ import annotations
 
 import os
 import pathlib
+import subprocess
+import sys
+import warnings
 
 import jax
+import jax._src.xla_bridge
 
 DEFAULT_CACHE_DIR = pathlib.Path.home() / ".cache" / "ds_pmnet_jax" / "jax_compilation_cache"
 
@@ -26,3 +30,35 @@ def enable_compilation_cache(cache_dir: str | os.PathLike | None = None) -> path
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     return path
+
+
+def _accepted_by_xla(flag: str) -> bool:
+    """Whether this jaxlib's XLA knows ``flag``: an unknown flag in ``XLA_FLAGS`` aborts the
+    process, so it is tried in a child process first."""
+    env = dict(os.environ, XLA_FLAGS=flag, JAX_PLATFORMS="cpu")
+    probe = subprocess.run([sys.executable, "-c", "import jax; jax.devices()"], env=env, capture_output=True)
+    return probe.returncode == 0
+
+
+def add_xla_flags(flags: str) -> list[str]:
+    """Append space-separated XLA ``flags`` to ``$XLA_FLAGS``; returns those added.
+
+    Must run before JAX starts its backend (the first computation, or ``jax.devices()``). A
+    flag whose name the user already set in ``XLA_FLAGS`` is left to the user's value, and one
+    this jaxlib does not know is skipped with a warning (XLA would abort on it).
+    """
+    if jax._src.xla_bridge.backends_are_initialized():  # noqa: SLF001 - no public query exists
+        raise RuntimeError("add_xla_flags must run before JAX starts its backend")
+    current = os.environ.get("XLA_FLAGS", "")
+    set_names = {f.split("=")[0] for f in current.split()}
+    added = []
+    for flag in flags.split():
+        if flag.split("=")[0] in set_names:
+            continue
+        if not _accepted_by_xla(flag):
+            warnings.warn(f"this jaxlib's XLA does not know {flag!r}; running without it", stacklevel=2)
+            continue
+        added.append(flag)
+    if added:
+        os.environ["XLA_FLAGS"] = " ".join([current] + added).strip()
+    return added

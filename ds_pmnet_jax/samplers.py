@@ -3,7 +3,7 @@
 Every function is pure and ``jit``-, ``vmap``- and ``grad``-able; randomness comes only from
 an explicit PRNG key argument.
 
-Units and layout (DESIGN.md §1-§6):
+Units and layout (docs/design.md §1-§6):
 
 * Hypotheses live in normalised inverse depth ``t`` (see ``geometry.depth_to_t``): 0 at
   ``d_max``, 1 at ``d_min``. Hypothesis stacks are ``[B, D, H, W]`` (hypothesis axis after
@@ -111,7 +111,7 @@ def flow_gather(field: jax.Array, offsets: jax.Array, *, padding: str = "border"
       field: ``[B, H, W]`` map to read (e.g. the previous depth or t estimate).
       offsets: ``[B, M, H, W, 2]`` per-pixel offsets ``(dx, dy)`` in pixels (a fixed pattern
         broadcasts as ``ring_offsets()[None, :, None, None, :]``).
-      padding: ``"border"`` (clamp positions to the image, DESIGN.md §3) or ``"zeros"``.
+      padding: ``"border"`` (clamp positions to the image, docs/design.md §3) or ``"zeros"``.
 
     Returns:
       ``[B, M, H, W]``: ``out[b, m, y, x] = field[b]`` bilinearly sampled at
@@ -304,7 +304,7 @@ def uniform_perturbation(mu: jax.Array, half_range: jax.Array, num: int) -> jax.
 
     Args:
       mu: ``[B, H, W]`` in t; half_range: scalar or ``[B, H, W]`` in t
-        (DESIGN.md §6: ``eps * kappa * delta_{level-1}``).
+        (docs/design.md §6: ``eps * kappa * delta_{level-1}``).
 
     Returns:
       ``[B, num, H, W]`` with offsets ``half_range * ((2j + 1) / num - 1)``, ascending.

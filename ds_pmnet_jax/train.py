@@ -30,8 +30,10 @@ The workdir (written by process 0)::
 
 A SIGTERM or Ctrl-C ends the run at the next step boundary after saving a checkpoint (a second
 Ctrl-C stops at once, and saves too); an exception in the loop (a data error, a broken
-terminal) saves the last whole state before it propagates. On resume the records after the restored step are dropped from
-metrics.jsonl, so it reads as one uninterrupted run.
+terminal) saves the last whole state before it propagates. On resume the records after the
+restored step are dropped from metrics.jsonl, so it reads as one uninterrupted run. A
+checkpoint that does not restore (damaged files) is moved to ``checkpoints/damaged/`` and the
+step before it is used (``training.restore_latest_intact``).
 """
 
 from __future__ import annotations
@@ -40,11 +42,8 @@ import argparse
 import dataclasses
 import json
 import math
-import os
 import pathlib
 import signal
-import socket
-import struct
 import sys
 import threading
 import time
@@ -56,7 +55,7 @@ from tqdm import tqdm
 
 from ds_pmnet_jax import config as config_lib
 from ds_pmnet_jax import metrics as metrics_lib
-from ds_pmnet_jax import quiet, training, viz
+from ds_pmnet_jax import quiet, run_log, runtime, training, viz
 from ds_pmnet_jax.data import io, layouts, pipeline, synthetic
 from ds_pmnet_jax.experiment import ExperimentConfig
 from ds_pmnet_jax.models import build_model
@@ -64,11 +63,6 @@ from ds_pmnet_jax.models import build_model
 __all__ = [
     "build_datasets",
     "prepare_sample",
-    "crc32c",
-    "masked_crc32c",
-    "encode_event",
-    "EventWriter",
-    "MetricsLog",
     "write_pictures",
     "train_and_evaluate",
     "main",
@@ -197,142 +191,6 @@ def prepare_sample(sample: dict, use_object_mask: bool) -> dict:
     if use_object_mask:
         out["mask"] = sample["mask"] & sample["object_mask"]
     return out
-
-
-# ---------------------------------------------------------------------------------------------
-# TensorBoard event files (TFRecord framing around hand-encoded Event protobufs)
-# ---------------------------------------------------------------------------------------------
-
-
-def _crc32c_table() -> list[int]:
-    poly = 0x82F63B78  # Castagnoli, reflected
-    table = []
-    for n in range(256):
-        c = n
-        for _ in range(8):
-            c = (c >> 1) ^ poly if c & 1 else c >> 1
-        table.append(c)
-    return table
-
-
-_CRC32C_TABLE = _crc32c_table()
-
-
-def crc32c(data: bytes) -> int:
-    """CRC-32C (Castagnoli) of ``data``, as TFRecord uses it."""
-    crc = 0xFFFFFFFF
-    table = _CRC32C_TABLE
-    for byte in data:
-        crc = table[(crc ^ byte) & 0xFF] ^ (crc >> 8)
-    return crc ^ 0xFFFFFFFF
-
-
-def masked_crc32c(data: bytes) -> int:
-    """TFRecord's masked CRC: ``rotate_right(crc, 15) + 0xa282ead8`` (mod 2^32)."""
-    crc = crc32c(data)
-    return (((crc >> 15) | (crc << 17)) + 0xA282EAD8) & 0xFFFFFFFF
-
-
-def _tfrecord(data: bytes) -> bytes:
-    length = struct.pack("<Q", len(data))
-    return length + struct.pack("<I", masked_crc32c(length)) + data + struct.pack("<I", masked_crc32c(data))
-
-
-def _varint(n: int) -> bytes:
-    if n < 0:
-        n += 1 << 64  # int64 two's complement, as protobuf encodes negative int64
-    out = bytearray()
-    while True:
-        low, n = n & 0x7F, n >> 7
-        out.append(low | 0x80 if n else low)
-        if not n:
-            return bytes(out)
-
-
-def _length_delimited(field: int, payload: bytes) -> bytes:
-    return _varint(field << 3 | 2) + _varint(len(payload)) + payload
-
-
-def encode_event(wall_time: float, step: int, *, file_version: str | None = None,
-                 scalars: dict[str, float] | None = None, session_start: bool = False) -> bytes:
-    """A serialized ``tensorflow.Event``.
-
-    Fields used (``event.proto`` / ``summary.proto``): ``wall_time`` 1 (double), ``step`` 2
-    (int64), then one of ``file_version`` 3 (string), ``summary`` 5 (``Summary``: repeated
-    ``value`` 1, each ``Value`` with ``tag`` 1 and ``simple_value`` 2 (float)) or ``session_log``
-    7 (``SessionLog`` with ``status`` 1 = START, which tells TensorBoard to drop the events
-    after ``step`` left by an interrupted run).
-    """
-    msg = _varint(1 << 3 | 1) + struct.pack("<d", float(wall_time)) + _varint(2 << 3 | 0) + _varint(int(step))
-    if file_version is not None:
-        msg += _length_delimited(3, file_version.encode("utf-8"))
-    if scalars:
-        values = b"".join(
-            _length_delimited(1, _length_delimited(1, tag.encode("utf-8")) + _varint(2 << 3 | 5)
-                              + struct.pack("<f", float(value)))
-            for tag, value in scalars.items())
-        msg += _length_delimited(5, values)
-    if session_start:
-        msg += _length_delimited(7, _varint(1 << 3 | 0) + _varint(1))
-    return msg
-
-
-class EventWriter:
-    """Appends scalar events to ``logdir/events.out.tfevents.<time>.<host>.<pid>`` (flushed per write)."""
-
-    def __init__(self, logdir):
-        logdir = pathlib.Path(logdir)
-        logdir.mkdir(parents=True, exist_ok=True)
-        now = time.time()
-        self.path = logdir / f"events.out.tfevents.{int(now)}.{socket.gethostname()}.{os.getpid()}"
-        self._file = open(self.path, "ab")
-        self._write(encode_event(now, 0, file_version="brain.Event:2"))
-
-    def _write(self, event: bytes) -> None:
-        self._file.write(_tfrecord(event))
-        self._file.flush()
-
-    def scalars(self, step: int, values: dict[str, float]) -> None:
-        finite = {k: float(v) for k, v in values.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
-        if finite:
-            self._write(encode_event(time.time(), step, scalars=finite))
-
-    def session_start(self, step: int) -> None:
-        """Mark a restart at ``step`` (TensorBoard discards older events with a larger step)."""
-        self._write(encode_event(time.time(), step, session_start=True))
-
-    def close(self) -> None:
-        self._file.close()
-
-
-class MetricsLog:
-    """``metrics.jsonl`` and TensorBoard scalars; a no-op unless ``enabled`` (process 0)."""
-
-    def __init__(self, workdir, enabled: bool = True):
-        self.enabled = enabled
-        self.path = pathlib.Path(workdir) / "metrics.jsonl"
-        self.tb = EventWriter(pathlib.Path(workdir) / "tensorboard") if enabled else None
-
-    def truncate_after(self, step: int) -> None:
-        """Drop records with ``"step" > step`` (left by a run that died after its last checkpoint)."""
-        if not self.enabled or not self.path.is_file():
-            return
-        keep = [line for line in self.path.read_text().splitlines()
-                if line.strip() and json.loads(line).get("step", 0) <= step]
-        self.path.write_text("".join(line + "\n" for line in keep))
-        self.tb.session_start(step)
-
-    def write(self, record: dict) -> None:
-        if not self.enabled:
-            return
-        with open(self.path, "a") as f:
-            f.write(json.dumps(record) + "\n")
-        if "event" not in record:
-            self.tb.scalars(int(record["step"]), {k: v for k, v in record.items() if "/" in k or k.endswith("_per_s")})
-
-    def close(self) -> None:
-        if self.tb is not None:
-            self.tb.close()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -482,13 +340,49 @@ def _init_from(state: training.TrainState, path: str, mesh, model_config, module
             theirs = jax.tree_util.tree_structure(variables[name])
             if ours != theirs:
                 raise ValueError(f"{path}: the checkpoint's {name} do not match the model (different model config?)")
-            for a, b in zip(jax.tree_util.tree_leaves(getattr(state, name)), jax.tree_util.tree_leaves(variables[name])):
+            pairs = zip(jax.tree_util.tree_leaves(getattr(state, name)), jax.tree_util.tree_leaves(variables[name]))
+            for a, b in pairs:
                 if a.shape != b.shape:
                     raise ValueError(f"{path}: a {name} array is {b.shape} in the checkpoint, {a.shape} in the model")
     repl = training.replicated(mesh)
     cast = lambda new, old: jax.device_put(np.asarray(new, old.dtype), repl)  # noqa: E731
     return state.replace(params=jax.tree_util.tree_map(cast, variables["params"], state.params),
                          batch_stats=jax.tree_util.tree_map(cast, variables["batch_stats"], state.batch_stats))
+
+
+class _StepMeter:
+    """The loop's throughput: the first step (compilation included) on its own, then the steps
+    per second of each logging interval, with pauses (validation, pictures) left out."""
+
+    def __init__(self):
+        self.first_step_s: float | None = None
+        self.interval_step_s: list[float] = []  # seconds per step of each interval with steps
+        self.restart()
+
+    def restart(self) -> None:
+        """Start a new interval now (after the first step, or a pause)."""
+        self._start, self._steps = time.perf_counter(), 0
+
+    def count(self) -> None:
+        self._steps += 1
+
+    def first(self, seconds: float) -> None:
+        self.first_step_s = seconds
+        self.restart()
+
+    def lap(self) -> float | None:
+        """Steps per second of the interval ending now (None without steps); starts the next."""
+        elapsed, steps = time.perf_counter() - self._start, self._steps
+        self.restart()
+        if not steps:
+            return None
+        self.interval_step_s.append(elapsed / steps)
+        return steps / elapsed
+
+    @property
+    def step_s(self) -> float | None:
+        """The mean of the intervals' seconds per step."""
+        return float(np.mean(self.interval_step_s)) if self.interval_step_s else None
 
 
 def _mean_records(pending: list[dict]) -> dict:
@@ -511,8 +405,8 @@ def train_and_evaluate(config: ExperimentConfig, workdir) -> dict:
     """
     workdir = pathlib.Path(workdir).absolute()
     workdir.mkdir(parents=True, exist_ok=True)
-    if config.train.compilation_cache_dir:
-        jax.config.update("jax_compilation_cache_dir", str(config.train.compilation_cache_dir))
+    cache = config.train.compilation_cache_dir
+    runtime.enable_compilation_cache(None if cache == "default" else cache)
     is_main = jax.process_index() == 0
     if is_main:
         config_lib.save_json(config, workdir / "config.json")
@@ -538,11 +432,12 @@ def train_and_evaluate(config: ExperimentConfig, workdir) -> dict:
     shape_kw = dict(num_views=views, height=height, width=width)
 
     manager = training.make_checkpoint_manager(workdir / "checkpoints", config.checkpoint)
-    log = MetricsLog(workdir, enabled=is_main)
-    resumed_from = manager.latest_step()
-    if resumed_from is not None:
+    log = run_log.MetricsLog(workdir, enabled=is_main)
+    resumed_from = None
+    if manager.latest_step() is not None:
         target = training.abstract_train_state(model, tx, mesh, **shape_kw)
-        state, data_step = training.restore_checkpoint(manager, target, resumed_from)
+        state, data_step, resumed_from = training.restore_latest_intact(
+            manager, target, log=lambda m: print(m, file=sys.stderr) if is_main else None)
         log.truncate_after(resumed_from)
         log.write({"event": "resume", "step": resumed_from, "devices": jax.device_count(),
                    "processes": jax.process_count()})
@@ -578,7 +473,7 @@ def train_and_evaluate(config: ExperimentConfig, workdir) -> dict:
     stop = _StopRequest()
     pending: list[dict] = []
     last_train, last_val = None, None
-    first_step_s, later_times = None, []
+    meter = _StepMeter()
     interrupted = failed = False
     log_every = max(config.train.log_every_steps, 1)
 
@@ -590,8 +485,8 @@ def train_and_evaluate(config: ExperimentConfig, workdir) -> dict:
 
     iterator = pipeline.batch_iterator(batches, batch_size=1, seed=0, shuffle=False, start_step=data_step,
                                        prefetch=config.data.prefetch) if step < total else None
-    t_last = time.perf_counter()
-    steps_since = 0
+    if is_main and step < total:
+        tqdm.write("train: compiling the training step (the first step includes it)...", file=sys.stderr)
     try:
         while step < total:
             local = {k: v[0] for k, v in next(iterator).items()}
@@ -599,23 +494,22 @@ def train_and_evaluate(config: ExperimentConfig, workdir) -> dict:
             state, m = train_step(state, training.global_batch(local, mesh))
             step += 1
             data_step += 1
-            steps_since += 1
+            meter.count()
             pending.append(m)
-            if first_step_s is None:
+            if meter.first_step_s is None:
                 jax.block_until_ready(m)
-                first_step_s = time.perf_counter() - t0
-                t_last = time.perf_counter()
-                steps_since = 0
+                meter.first(time.perf_counter() - t0)
+                if is_main:
+                    tqdm.write(f"train: compiled, and ran the first step, in {meter.first_step_s:.1f} s",
+                               file=sys.stderr)
             bar.update(1)
             if due(log_every) or step == total:
                 record = _mean_records(pending)
                 pending = []
-                now = time.perf_counter()
-                if steps_since:
-                    later_times.append((now - t_last) / steps_since)
-                    record["steps_per_s"] = steps_since / (now - t_last)
-                    record["samples_per_s"] = record["steps_per_s"] * batch_size
-                t_last, steps_since = now, 0
+                rate = meter.lap()
+                if rate is not None:
+                    record["steps_per_s"] = rate
+                    record["samples_per_s"] = rate * batch_size
                 record.update(step=step, epoch=step / steps_per_epoch, time=time.time())
                 log.write(record)
                 last_train = record
@@ -627,11 +521,11 @@ def train_and_evaluate(config: ExperimentConfig, workdir) -> dict:
                 log.write(dict(last_val, step=step, time=time.time()))
                 checkpoint({k: v for k, v in last_val.items() if math.isfinite(v)})
                 validated = True
-                t_last, steps_since = time.perf_counter(), 0  # keep validation out of the throughput
+                meter.restart()  # keep validation out of the throughput
             if val_batches is not None and (due(config.val.picture_every_steps)
                                             or (step == total and config.val.picture_every_steps)):
                 _pictures(state, eval_step, val_batches, mesh, config, workdir / "pictures", step)
-                t_last, steps_since = time.perf_counter(), 0
+                meter.restart()
             if not validated and (due(config.checkpoint.every_steps) or step == total):
                 checkpoint()
             if stop.requested():
@@ -678,8 +572,8 @@ def train_and_evaluate(config: ExperimentConfig, workdir) -> dict:
         "val": last_val,
         "first_val": first_val,
         "best_step": best,
-        "first_step_s": first_step_s,
-        "step_s": float(np.mean(later_times)) if later_times else None,
+        "first_step_s": meter.first_step_s,
+        "step_s": meter.step_s,
     }
 
 
@@ -704,10 +598,12 @@ def main(argv=None) -> int:
     quiet.silence_unactionable_warnings()
     try:
         io.check_output_folder(args.workdir, "--workdir")
-        training.initialize_distributed(args.coordinator_address, args.num_processes, args.process_id,
-                                        auto=args.distributed_auto)
         overrides = list(args.overrides) + (["train.progress=False"] if args.no_progress else [])
         cfg = config_lib.load_config(args.config, overrides)
+        if isinstance(cfg, ExperimentConfig):
+            runtime.add_xla_flags(cfg.train.xla_flags)  # before anything starts JAX's backend
+        training.initialize_distributed(args.coordinator_address, args.num_processes, args.process_id,
+                                        auto=args.distributed_auto)
     except ValueError as e:
         parser.error(str(e))
     if not isinstance(cfg, ExperimentConfig):

@@ -40,7 +40,8 @@ import math
 import os
 import pathlib
 import shutil
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import flax.struct
 import jax
@@ -88,6 +89,7 @@ BATCH_KEYS = ("images", "K", "E", "depth_range", "depth_gt", "mask")
 
 # Where deleted checkpoint steps are moved before they are removed (see make_checkpoint_manager).
 TRASH = "deleted"
+DAMAGED = "damaged"  # steps that failed to restore, kept for inspection
 
 # The outputs the validation pass reads back (pictures and metrics), besides ``flow0``.
 EVAL_OUTPUTS = ("depth", "uncertainty", "confidence")
@@ -523,6 +525,47 @@ def save_checkpoint(manager: ocp.CheckpointManager, state: TrainState, data_step
         return False
     empty_trash(manager.directory)
     return manager.save(step, args=ocp.args.StandardSave(_tree(state, data_step)), metrics=metrics, force=force)
+
+
+def restore_latest_intact(manager: ocp.CheckpointManager, target, *,
+                          log: Callable[[str], None] = print) -> tuple[TrainState, int, int] | None:
+    """Restore the newest step that restores, moving damaged newer ones aside.
+
+    A step that fails to restore (files cut short or lost by a disk, another program or a copy)
+    is renamed into ``directory/damaged/<step>`` (process 0), never deleted, and the next older
+    step is tried; each is reported through ``log``. A later save of the same step number then
+    finds the name free.
+
+    Returns:
+      ``(state, data_step, step)``, or None when the directory holds no step at all.
+
+    Raises:
+      ValueError: there are steps but none restores (every one has been moved aside), naming
+        the directory and each step's error.
+    """
+    steps = sorted(manager.all_steps(), reverse=True)
+    errors = []
+    for step in steps:
+        try:
+            state, data_step = restore_checkpoint(manager, target, step)
+        except Exception as e:  # noqa: BLE001 - Orbax and TensorStore raise many kinds here
+            reason = f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"
+            errors.append(f"step {step}: {reason}")
+            damaged = pathlib.Path(manager.directory) / DAMAGED / str(step)
+            if jax.process_index() == 0:
+                damaged.parent.mkdir(parents=True, exist_ok=True)
+                if damaged.exists():
+                    shutil.rmtree(damaged)
+                (pathlib.Path(manager.directory) / str(step)).rename(damaged)
+            log(f"{manager.directory}: checkpoint step {step} does not restore ({reason}); moved it to {damaged}")
+            continue
+        if errors:
+            manager.reload()
+        return state, data_step, step
+    if errors:
+        manager.reload()
+        raise ValueError(f"{manager.directory}: no checkpoint restores (moved to {DAMAGED}/): " + "; ".join(errors))
+    return None
 
 
 def restore_checkpoint(manager: ocp.CheckpointManager, target, step: int | None = None) -> tuple[TrainState, int]:

@@ -6,7 +6,8 @@
 For each workdir: the model's two sampler switches (config.json), the validation of the initial
 parameters (step 0, ``val.at_start``) and of the last validated step: depth MAE and the % of
 pixels within 1 % of depth; the lowest validated MAE and its step (the checkpoint kept as best);
-the steps done and the wall time between the first and the last record. A workdir without both validations is reported as such.
+the steps done and the wall time between the first and the last record. A workdir without both
+validations is reported as such.
 """
 
 from __future__ import annotations

@@ -5,6 +5,7 @@ skips with a reason when it is absent, and fails instead when ``DS_PMNET_REQUIRE
 (as ``.ci/run`` sets), so CI can never skip a real-data test silently.
 """
 
+import importlib.util
 import os
 import pathlib
 
@@ -35,3 +36,11 @@ def shared_path(*parts: str) -> pathlib.Path:
 @pytest.fixture
 def shared_dir() -> pathlib.Path:
     return shared_path()
+
+
+def script_module(name: str):
+    """``scripts/<name>.py`` imported as a module (the scripts are not a package)."""
+    spec = importlib.util.spec_from_file_location(name, REPO_ROOT / "scripts" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

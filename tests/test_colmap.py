@@ -550,9 +550,11 @@ def test_image_size_mismatch_and_missing_image(scene, tmp_path):
     with pytest.raises(ValueError, match=r"12x10 but its COLMAP camera says 64x48") as info:
         colmap.import_colmap(tmp_path / "sparse", tmp_path / "images", tmp_path / "out", progress=False)
     assert name in str(info.value)
+    # The failed import (its images sorted by name, so some were written first) left nothing.
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["images", "sparse"]
     os.remove(tmp_path / "images" / name)
     with pytest.raises(FileNotFoundError, match="m.png"):
-        colmap.import_colmap(tmp_path / "sparse", tmp_path / "images", tmp_path / "out", overwrite=True, progress=False)
+        colmap.import_colmap(tmp_path / "sparse", tmp_path / "images", tmp_path / "out", progress=False)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1,6 +1,6 @@
 """The experiment configs in configs/: each loads, round-trips through JSON, takes overrides;
 the four ablation configs differ only in the two sampler switches; dtu.py and
-blendedmvs_finetune.py hold the paper's numbers (DESIGN.md §7)."""
+blendedmvs_finetune.py hold the paper's numbers (docs/design.md §7)."""
 
 import dataclasses
 import itertools

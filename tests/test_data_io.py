@@ -400,6 +400,9 @@ def test_pfm_malformed(tmp_path, data, line, match):
     p = tmp_path / "bad.pfm"
     p.write_bytes(data)
     assert_value_error(io.read_pfm, p, line=line, match=match)
+    assert match in io.pfm_problem(p)  # the same reason, for deciding whether to keep an output
+    io.write_pfm(p, np.zeros((3, 4), np.float32))
+    assert io.pfm_problem(p) is None
 
 
 def test_write_pfm_shapes(tmp_path):

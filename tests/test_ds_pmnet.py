@@ -1,7 +1,6 @@
 """DS-PMNet: module and model shape contracts, tracing, gradients, ranges, the starting point,
 the cost functions and the loss, against numpy references."""
 
-import dataclasses
 import math
 
 import chex
@@ -204,7 +203,8 @@ def test_shape_contracts(height, width, views):
     sizes = [(height // 8, width // 8), (height // 4, width // 4), (height // 2, width // 2), (height, width)]
 
     fpn = FeaturePyramid()
-    fv = jax.eval_shape(lambda x: fpn.init_with_output(jax.random.key(0), x)[0], jax.ShapeDtypeStruct((B * views, height, width, 3), f32))
+    fv = jax.eval_shape(lambda x: fpn.init_with_output(jax.random.key(0), x)[0],
+                        jax.ShapeDtypeStruct((B * views, height, width, 3), f32))
     assert [f.shape for f in fv] == [(B * views, h, w, c) for (h, w), c in zip(sizes, (64, 32, 16, 8))]
 
     pi = PlaneIndicator()
@@ -253,7 +253,8 @@ def test_feature_pyramid_top_down_path_matches_numpy(channels):
                                     variables["params"])  # non-zero biases
     variables = {"params": params, "batch_stats": variables["batch_stats"]}
     outs, state = fpn.apply(variables, x, capture_intermediates=True)
-    act = {k: np.asarray(v["__call__"][0], np.float64) for k, v in state["intermediates"].items() if k.startswith("conv")}
+    act = {k: np.asarray(v["__call__"][0], np.float64) for k, v in state["intermediates"].items()
+           if k.startswith("conv")}
     p = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float64), params)
 
     def up(a):  # cv2's bilinear resize, half-pixel centres: the reference for upsample_bilinear
@@ -279,7 +280,8 @@ def test_bad_inputs_raise():
                        jax.ShapeDtypeStruct((1, 60, 80, 3), jnp.float32))
     with pytest.raises(ValueError, match="at least one source"):
         jax.eval_shape(lambda *a: model.init_with_output(jax.random.key(0), *a, key=jax.random.key(1))[0],
-                       jax.ShapeDtypeStruct((1, 1, 64, 64, 3), jnp.float32), jax.ShapeDtypeStruct((1, 1, 3, 3), jnp.float32),
+                       jax.ShapeDtypeStruct((1, 1, 64, 64, 3), jnp.float32),
+                       jax.ShapeDtypeStruct((1, 1, 3, 3), jnp.float32),
                        jax.ShapeDtypeStruct((1, 1, 4, 4), jnp.float32), jax.ShapeDtypeStruct((1, 2), jnp.float32))
 
 
@@ -408,6 +410,7 @@ def test_a_few_hundred_adam_steps_cut_the_depth_error(name):
     for i in range(200):
         params, stats, opt_state, loss = step(params, stats, opt_state, jax.random.fold_in(base, i))
     after = float(mae(params, stats))
-    print(f"{name}: full-resolution depth MAE {before:.4f} -> {after:.4f} ({before / after:.1f}x), final loss {float(loss):.3f}")
+    print(f"{name}: full-resolution depth MAE {before:.4f} -> {after:.4f} ({before / after:.1f}x), "
+          f"final loss {float(loss):.3f}")
     assert np.isfinite(after)
     assert after * 3 <= before

@@ -9,12 +9,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_ds_pmnet import _batch
 
 from ds_pmnet_jax.models.ds_pmnet import DSPMNet, DSPMNetConfig
 from ds_pmnet_jax.modules.features import FeaturePyramid, features_per_view
-from ds_pmnet_jax.modules.matcher import (ROW_TILE_HALO, ProbabilisticMatcher, matcher_by_row_tiles, row_tiles,
-                                         window_rows)
-from test_ds_pmnet import _batch
+from ds_pmnet_jax.modules.matcher import (
+    ROW_TILE_HALO,
+    ProbabilisticMatcher,
+    matcher_by_row_tiles,
+    row_tiles,
+    window_rows,
+)
 
 
 def _perturb(variables, scale=0.05, seed=3):

@@ -8,10 +8,10 @@ import time
 
 import numpy as np
 import pytest
+from conftest import REPO_ROOT, shared_path
 
 from ds_pmnet_jax import evaluate, fusion, viz
 from ds_pmnet_jax.data import io, synthetic
-from conftest import REPO_ROOT, shared_path
 
 
 def test_evaluate_ds_pmnet_random_init_writes_every_output(tmp_path):

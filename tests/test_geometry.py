@@ -5,8 +5,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from conftest import shared_path
+
 from ds_pmnet_jax import geometry as g
 
 
@@ -52,7 +52,8 @@ def test_project_backproject_round_trip_numpy_and_jax():
     assert isinstance(Xj, jax.Array)
     np.testing.assert_allclose(np.asarray(Xj), X, rtol=1e-5, atol=1e-4)
     # Against the direct formula X = R^T (d K^-1 [x, y, 1] - t).
-    x_cam = depth[..., None] * np.einsum("ij,...j->...i", np.linalg.inv(K), np.concatenate([pix, np.ones_like(pix[..., :1])], -1))
+    homogeneous = np.concatenate([pix, np.ones_like(pix[..., :1])], -1)
+    x_cam = depth[..., None] * np.einsum("ij,...j->...i", np.linalg.inv(K), homogeneous)
     X_ref = np.einsum("ji,...j->...i", E[:3, :3], x_cam - E[:3, 3])
     np.testing.assert_allclose(X, X_ref, atol=1e-9)
 
@@ -232,7 +233,8 @@ def test_warp_real_data_dvmvs_hololens():
     print("\nref src  L1@gt  L1@1.1gt  L1 no-warp (grey 0-255, mean-subtracted)")
     for r in rows:
         print(f"{r[0]:3d} {r[1]:3d}  {r[2]:6.2f}  {r[3]:7.2f}  {r[4]:7.2f}")
-    print(f"mean    {e_gt:6.2f}  {e_off:7.2f}  {e_none:7.2f}   ratios: gt/1.1gt {e_gt / e_off:.3f}, gt/no-warp {e_gt / e_none:.3f}")
+    print(f"mean    {e_gt:6.2f}  {e_off:7.2f}  {e_none:7.2f}   "
+          f"ratios: gt/1.1gt {e_gt / e_off:.3f}, gt/no-warp {e_gt / e_none:.3f}")
     assert e_gt <= 0.85 * e_off
     assert e_gt <= 0.5 * e_none
     assert e_none >= 3 * e_gt  # the data issue's camera-consistency bar

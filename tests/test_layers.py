@@ -194,7 +194,8 @@ def test_depth_block_size_is_the_largest_divisor():
 
 
 @pytest.mark.parametrize("depth,block", [(8, 2), (8, 4), (8, 8), (6, 3), (5, 4)])
-@pytest.mark.parametrize("kernel,stride,padding", [((3, 3, 3), 1, 1), ((3, 1, 3), 1, (1, 0, 1)), ((1, 3, 3), 2, (0, 1, 1))])
+@pytest.mark.parametrize("kernel,stride,padding",
+                         [((3, 3, 3), 1, 1), ((3, 1, 3), 1, (1, 0, 1)), ((1, 3, 3), 2, (0, 1, 1))])
 def test_depth_blocked_conv3d_matches_torch_loop(depth, block, kernel, stride, padding):
     rng = np.random.default_rng(depth * 10 + block)
     cin, cout = 3, 2
@@ -282,3 +283,28 @@ def test_bad_arguments_raise():
         layers.ConvTranspose2d(4, 3, 2, padding=3).init(jax.random.key(0), jnp.zeros((1, 4, 4, 2)))
     with pytest.raises(ValueError, match="output_padding"):
         layers.ConvTranspose2d(4, 3, 2, padding=1, output_padding=2).init(jax.random.key(0), jnp.zeros((1, 4, 4, 2)))
+
+
+@pytest.mark.parametrize("kernel,padding", [(1, 0), (3, 1)])
+def test_conv3d_gradients_match_lax_conv3d(kernel, padding):
+    """Conv3d's rewritten forms (a matrix product for 1x1x1, the depth fold for 3x3x3) have the
+    gradients of XLA's native 3D convolution, with respect to the input and the kernel."""
+    rng = np.random.default_rng(kernel)
+    x = jnp.asarray(rng.normal(size=(2, 5, 6, 7, 4)), jnp.float32)
+    module = layers.Conv3d(3, (kernel,) * 3, padding=((padding, padding),) * 3, use_bias=False)
+    kernel_value = module.init(jax.random.key(0), x)["params"]["kernel"]
+    cot = jnp.asarray(rng.normal(size=(2, 5, 6, 7, 3)), jnp.float32)
+
+    def ours(x, k):
+        return jnp.sum(module.apply({"params": {"kernel": k}}, x) * cot)
+
+    def native(x, k):
+        y = jax.lax.conv_general_dilated(x, k, (1, 1, 1), [(padding, padding)] * 3,
+                                         dimension_numbers=("NDHWC", "DHWIO", "NDHWC"),
+                                         precision=jax.lax.Precision.HIGHEST)
+        return jnp.sum(y * cot)
+
+    got = jax.grad(ours, argnums=(0, 1))(x, kernel_value)
+    want = jax.grad(native, argnums=(0, 1))(x, kernel_value)
+    for g, w in zip(got, want):
+        np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=1e-4, atol=1e-4)

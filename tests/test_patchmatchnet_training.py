@@ -5,10 +5,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from conftest import REPO_ROOT, shared_path
-from ds_pmnet_jax import config as config_lib
+
 from ds_pmnet_jax import checkpoints, convert, training
+from ds_pmnet_jax import config as config_lib
 from ds_pmnet_jax import train as train_lib
 from ds_pmnet_jax.data import synthetic
 from ds_pmnet_jax.losses import patchmatchnet_loss
@@ -34,15 +34,17 @@ def test_patchmatchnet_loss_matches_numpy(depth_units):
     dr = jnp.asarray([[dmin, dmax]] * B, jnp.float32)
     loss, parts = patchmatchnet_loss(outputs, jnp.asarray(gt), dr, mask=jnp.asarray(mask), depth_units=depth_units)
     unit = 1.0 if depth_units == "dataset" else (dmax - dmin) / 477.5
-    ref = 0.0
+    ref = {}
     for s, depths in [(s, outputs["depths"][f"stage_{s}"]) for s in (3, 2, 1)] + [(0, (outputs["depth"],))]:
+        ref[s] = 0.0
         for d in depths:
             f = H // d.shape[1]
             g = gt[:, ::f, ::f].astype(np.float64)
             v = (g >= dmin) & (g <= dmax) & mask[:, ::f, ::f]
-            ref += _smooth_l1(np.abs(g - np.asarray(d, np.float64)) / unit)[v].mean()
-    assert float(loss) == pytest.approx(ref, rel=1e-5)
-    assert float(parts["depth_stage0"]) < float(parts["depth_stage3"])
+            ref[s] += _smooth_l1(np.abs(g - np.asarray(d, np.float64)) / unit)[v].mean()
+    assert float(loss) == pytest.approx(sum(ref.values()), rel=1e-5)
+    for s, value in ref.items():  # each stage's part: its iterations' terms (stage 0 is the refined depth)
+        assert float(parts[f"depth_stage{s}"]) == pytest.approx(value, rel=1e-5)
 
 
 def test_a_patchmatchnet_training_step_from_the_official_feature_trunk(tmp_path, capsys):

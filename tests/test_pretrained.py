@@ -3,8 +3,8 @@
 import jax
 import numpy as np
 import pytest
-
 from conftest import shared_path
+
 from ds_pmnet_jax import checkpoints
 from ds_pmnet_jax.evaluate import EvalConfig
 from ds_pmnet_jax.models.patchmatchnet import PatchmatchNetConfig

@@ -1,20 +1,12 @@
 """Held-out real frames: the view-id split, the metrics of the real-frames report, calibration."""
 
-import importlib.util
 
 import numpy as np
 import pytest
+from conftest import script_module, shared_path
 
-from conftest import REPO_ROOT, shared_path
 from ds_pmnet_jax import metrics
 from ds_pmnet_jax.data import io, layouts
-
-
-def _report_module():
-    spec = importlib.util.spec_from_file_location("real_frames_report", REPO_ROOT / "scripts" / "real_frames_report.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def test_parse_view_ids():
@@ -67,7 +59,7 @@ def test_reliability_of_a_hand_made_and_a_calibrated_predictor():
 
 def test_priors_are_fitted_on_the_prior_frames_only():
     scene = shared_path("data", "dvmvs_hololens")
-    report = _report_module()
+    report = script_module("real_frames_report")
     constant, per_pixel = report.prior_maps(scene, "0-3")
     depths = np.stack([io.read_pfm(scene / "depth_gt" / f"{i:08d}.pfm") for i in range(4)]).astype(np.float64)
     valid = depths > 0

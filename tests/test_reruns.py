@@ -247,3 +247,26 @@ def test_an_existing_file_as_output_folder_is_a_clear_error(tmp_path, capsys):
         train_lib.main(["--config", str(REPO_ROOT / "configs" / "synthetic_cpu.py"), "--workdir", str(taken)])
     assert exit_info.value.code == 2 and f"--workdir {taken}: an existing file" in capsys.readouterr().err
     assert taken.read_text() == "keep me\n"
+
+
+# --------------------------------------------------------------------------------------------
+# damaged outputs are computed again, never kept
+# --------------------------------------------------------------------------------------------
+
+
+def test_a_damaged_depth_map_is_computed_again_on_rerun(tmp_path, fake_predictor, capsys):
+    a, scene_a = _scene(tmp_path / "data" / "scene_a", 1)
+    out = tmp_path / "out"
+    evaluate.run(CFG, WEIGHTS, [a], out, progress=False, log=lambda m: None)
+    damaged = out / "scene_a" / "depth_est" / "00000001.pfm"
+    whole = damaged.read_bytes()
+    damaged.write_bytes(whole[: len(whole) // 2])  # a disk or another program cut it short
+    capsys.readouterr()
+    result = evaluate.run(CFG, WEIGHTS, [a], out, progress=False, log=lambda m: None)
+    row = result["rows"][0]
+    assert (row["inferred"], row["done"]) == (1, 3)  # only the damaged view ran again
+    said = [line for line in capsys.readouterr().out.splitlines() if "damaged" in line]
+    assert len(said) == 1 and "view 1: a damaged output, computed again:" in said[0]
+    assert f"{damaged}: PFM data truncated" in said[0]
+    assert damaged.read_bytes() == whole
+    np.testing.assert_allclose(row["mae"], _reference(scene_a)["mae"], rtol=1e-12)

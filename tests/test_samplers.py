@@ -44,10 +44,12 @@ def test_single_component_matches_scipy_laplace():
     sigma, loc = 2.3, -0.7
     ref = scipy.stats.laplace(loc=loc, scale=sigma / SQRT2)
     z = np.linspace(-12, 12, 97)
-    np.testing.assert_allclose(np.asarray(s.laplace_log_prob(jnp.asarray(z), sigma, loc)), ref.logpdf(z), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(s.laplace_log_prob(jnp.asarray(z), sigma, loc)), ref.logpdf(z),
+                               rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(np.asarray(s.laplace_cdf(jnp.asarray(z), sigma, loc)), ref.cdf(z), atol=1e-6)
     p = np.linspace(0.001, 0.999, 57)
-    np.testing.assert_allclose(np.asarray(s.laplace_quantile(jnp.asarray(p), sigma, loc)), ref.ppf(p), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(s.laplace_quantile(jnp.asarray(p), sigma, loc)), ref.ppf(p),
+                               rtol=1e-5, atol=1e-5)
     # A one-component mixture (alpha = (1, 0)) is the same distribution.
     mix = s.mixture_log_prob(jnp.asarray(z), jnp.asarray([1.0, 0.0]), jnp.asarray([sigma, 5.0]), loc)
     np.testing.assert_allclose(np.asarray(mix), ref.logpdf(z), rtol=1e-5, atol=1e-5)
@@ -58,7 +60,8 @@ def test_single_component_matches_scipy_laplace():
 def test_cdf_of_quantile_is_identity():
     p = jnp.linspace(1e-4, 1 - 1e-4, 1001)
     for sigma, loc in [(1.0, 0.0), (0.05, 3.0), (250.0, -10.0)]:
-        np.testing.assert_allclose(np.asarray(s.laplace_cdf(s.laplace_quantile(p, sigma, loc), sigma, loc)), np.asarray(p), atol=2e-6)
+        np.testing.assert_allclose(np.asarray(s.laplace_cdf(s.laplace_quantile(p, sigma, loc), sigma, loc)),
+                                   np.asarray(p), atol=2e-6)
 
 
 def test_mixture_interval_prob_and_visibility_closed_form():
@@ -66,9 +69,11 @@ def test_mixture_interval_prob_and_visibility_closed_form():
     sigma = jnp.asarray([[1.0, 2.0], [1.0, 9.0]])
     R = 1.0
     p1 = 1 - np.exp(-SQRT2 * R / np.asarray(sigma))
-    np.testing.assert_allclose(np.asarray(s.mixture_interval_prob(R, alpha, sigma)), (np.asarray(alpha) * p1).sum(-1), rtol=1e-6)
-    np.testing.assert_allclose(np.asarray(s.visibility(alpha, sigma, R)), (np.asarray(alpha) * p1**2).sum(-1), rtol=1e-6)
-    np.testing.assert_allclose(np.asarray(s.visibility(alpha, sigma, R, squared=False)), (np.asarray(alpha) * p1).sum(-1), rtol=1e-6)
+    mass = (np.asarray(alpha) * p1).sum(-1)
+    np.testing.assert_allclose(np.asarray(s.mixture_interval_prob(R, alpha, sigma)), mass, rtol=1e-6)
+    squared_mass = (np.asarray(alpha) * p1**2).sum(-1)
+    np.testing.assert_allclose(np.asarray(s.visibility(alpha, sigma, R)), squared_mass, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(s.visibility(alpha, sigma, R, squared=False)), mass, rtol=1e-6)
     # The interval probability equals a CDF difference of the mixture.
     diff = s.mixture_cdf(jnp.full((2,), R), alpha, sigma) - s.mixture_cdf(jnp.full((2,), -R), alpha, sigma)
     np.testing.assert_allclose(np.asarray(s.mixture_interval_prob(R, alpha, sigma)), np.asarray(diff), atol=1e-6)
@@ -89,7 +94,8 @@ def test_nll_and_gradient_finite_at_extremes():
         for gr in grads:
             assert np.all(np.isfinite(np.asarray(gr)))
     # Extreme mixture weights as well.
-    g_alpha = jax.grad(lambda a: s.mixture_nll(1e6, jax.nn.softmax(a), jnp.asarray([1.0, 1e4])))(jnp.asarray([30.0, -30.0]))
+    g_alpha = jax.grad(lambda a: s.mixture_nll(1e6, jax.nn.softmax(a), jnp.asarray([1.0, 1e4])))(
+        jnp.asarray([30.0, -30.0]))
     assert np.all(np.isfinite(np.asarray(g_alpha)))
 
 

@@ -9,12 +9,11 @@ The figures are those of the model card (README), measured with::
 A broken loader, or a model change that breaks the weights, fails here.
 """
 
-import importlib.util
 import json
 
 import numpy as np
+from conftest import script_module, shared_path
 
-from conftest import REPO_ROOT, shared_path
 from ds_pmnet_jax import checkpoints, evaluate
 from ds_pmnet_jax.models.ds_pmnet import DSPMNetConfig
 
@@ -22,18 +21,12 @@ from ds_pmnet_jax.models.ds_pmnet import DSPMNetConfig
 MEASURED_ABSREL = {65: 0.1610, 74: 0.1148, 83: 0.0470}
 
 
-def _report_module():
-    spec = importlib.util.spec_from_file_location("real_frames_report", REPO_ROOT / "scripts" / "real_frames_report.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
 
 def test_shipped_ds_pmnet_keeps_its_measured_accuracy_on_real_frames():
     scene = shared_path("data", "dvmvs_hololens")
     _, model_config = checkpoints.load_variables("pretrained:ds_pmnet")
     assert isinstance(model_config, DSPMNetConfig)
-    rows, calibration = _report_module().evaluate_model("pretrained:ds_pmnet", scene, "65-83", 5,
+    rows, calibration = script_module("real_frames_report").evaluate_model("pretrained:ds_pmnet", scene, "65-83", 5,
                                                         refs=set(MEASURED_ABSREL))
     assert sorted(r["ref_id"] for r in rows) == sorted(MEASURED_ABSREL)
     for r in rows:

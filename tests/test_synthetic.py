@@ -13,7 +13,6 @@ from ds_pmnet_jax import geometry as g
 from ds_pmnet_jax.data import io
 from ds_pmnet_jax.data import synthetic as syn
 
-
 # ---------------------------------------------------------------------------------------------
 # Helpers (independent of the module under test)
 # ---------------------------------------------------------------------------------------------
@@ -413,7 +412,8 @@ def test_pair_scores_closed_form_on_a_small_patch():
         theta = np.degrees(np.arccos(np.sum(a * b, -1) / np.linalg.norm(a, axis=-1) / np.linalg.norm(b, axis=-1)))
         np.testing.assert_allclose(scores[0, j], _mvsnet_g(theta).sum(), rtol=1e-9)
         count = seen.sum()
-        centre_angle = np.degrees(np.arccos(centers[0] @ centers[j] / np.linalg.norm(centers[0]) / np.linalg.norm(centers[j])))
+        cosine = centers[0] @ centers[j] / np.linalg.norm(centers[0]) / np.linalg.norm(centers[j])
+        centre_angle = np.degrees(np.arccos(cosine))
         assert centre_angle == pytest.approx(5.0 * ((j + 1) // 2), abs=1e-9)
         assert scores[0, j] / count == pytest.approx(float(_mvsnet_g(centre_angle)), abs=0.03)
     # 5-degree views (1, 2) rank above the 10-degree ones (3, 4).
@@ -503,3 +503,55 @@ def test_make_dataset_and_cli(tmp_path):
     assert syn.scene_seed(7, 0) != syn.scene_seed(7, 1) != syn.scene_seed(8, 1)
     with pytest.raises(SystemExit):
         syn.main([str(out), "--height", "30"])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["synth"]  # no partial folder left behind
+
+
+def test_make_dataset_never_writes_over_scenes_and_a_stopped_run_leaves_nothing(tmp_path, monkeypatch, capsys):
+    out = tmp_path / "synth"
+    syn.make_dataset(out, 1, 0, syn.SceneConfig(height=32, width=48, num_views=3))
+    before = sorted(str(p.relative_to(out)) for p in out.rglob("*"))
+    # A second set into the same folder would leave scene_0001 of neither set: refused.
+    with pytest.raises(SystemExit) as stop:
+        syn.main([str(out), "--num-scenes", "2", "--height", "32", "--width", "48", "--num-views", "3"])
+    assert stop.value.code == 2 and "exists and is not an empty folder" in capsys.readouterr().err
+    assert sorted(str(p.relative_to(out)) for p in out.rglob("*")) == before
+    # A run stopped half-way (here: in its second scene) leaves no "synth2" folder at all ...
+    real_write = syn.write_scene
+    calls = []
+
+    def stop_on_second(scene, path):
+        calls.append(path)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real_write(scene, path)
+
+    monkeypatch.setattr(syn, "write_scene", stop_on_second)
+    with pytest.raises(KeyboardInterrupt):
+        syn.make_dataset(tmp_path / "synth2", 3, 0, syn.SceneConfig(height=32, width=48, num_views=3))
+    assert not (tmp_path / "synth2").exists()
+    # ... and the next run writes the whole set from the start.
+    monkeypatch.setattr(syn, "write_scene", real_write)
+    dirs = syn.make_dataset(tmp_path / "synth2", 3, 0, syn.SceneConfig(height=32, width=48, num_views=3))
+    assert [d.name for d in dirs] == ["scene_0000", "scene_0001", "scene_0002"] and all(d.is_dir() for d in dirs)
+    assert (tmp_path / "synth2" / "scene_list.txt").read_text().split() == [d.name for d in dirs]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["synth", "synth2"]
+
+
+def test_reference_sample_is_the_sample_the_written_scene_reads_back(tmp_path):
+    """The in-memory sample (benchmarks, tests, the quickstart) equals what the MVSNet test layout
+    gives for the same view after write_scene (images through PNG, cams through text)."""
+    from ds_pmnet_jax.data import layouts
+
+    scene = syn.make_scene(syn.SceneConfig(height=32, width=40, num_views=4, seed=3, supersample=1))
+    root = syn.write_scene(scene, tmp_path / "scene")
+    ds = layouts.TestFolderDataset(root, num_views=3)
+    index = [ref for _, ref in ds.items()].index(2)
+    read = ds[index]
+    mine = syn.reference_sample(scene, 2, 3)
+    np.testing.assert_array_equal(mine["images"], np.asarray(read["images"]))  # PNG is lossless
+    np.testing.assert_allclose(mine["K"], np.asarray(read["K"]), rtol=1e-6)
+    np.testing.assert_allclose(mine["E"], np.asarray(read["E"]), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(mine["depth_range"], np.asarray(read["depth_range"]), rtol=1e-6)
+    np.testing.assert_array_equal(mine["depth_gt"], np.asarray(read["depth_gt"]))
+    with pytest.raises(ValueError, match="view 2 has 3 sources, 4 asked"):
+        syn.reference_sample(scene, 2, 5)

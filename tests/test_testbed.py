@@ -8,8 +8,8 @@ import dataclasses
 
 import numpy as np
 import pytest
-
 from conftest import REPO_ROOT, shared_path
+
 from ds_pmnet_jax import geometry
 from ds_pmnet_jax.config import load_config
 from ds_pmnet_jax.data import io, synthetic

@@ -43,7 +43,8 @@ def test_recorded_torch_rand_draws_are_reproduced_bit_for_bit():
             rand, seed = f["rand_000"], int(f["torch_seed"])
             calls = json.loads(str(f["rand_calls_json"]))
         assert seed == 0
-        assert [(c["fn"], tuple(c["shape"]), c["dtype"]) for c in calls] == [("torch.rand", rand.shape, "torch.float32")]
+        got = [(c["fn"], tuple(c["shape"]), c["dtype"]) for c in calls]
+        assert got == [("torch.rand", rand.shape, "torch.float32")]
         got = TorchRandStream(seed).draw(0, rand.shape)
         np.testing.assert_array_equal(got, rand, err_msg=name)
 

@@ -28,8 +28,7 @@ import pytest
 from conftest import REPO_ROOT
 
 from ds_pmnet_jax import config as config_lib
-from ds_pmnet_jax import training
-from ds_pmnet_jax import train as train_lib
+from ds_pmnet_jax import run_log, training
 from ds_pmnet_jax.data import synthetic
 from ds_pmnet_jax.experiment import CheckpointConfig, OptimConfig
 from ds_pmnet_jax.models.ds_pmnet import DSPMNet
@@ -59,19 +58,10 @@ H, W, V = 32, 40, 3
 
 def _scene_batch(seeds=(0, 1)) -> dict:
     """A global batch of synthetic references and their two best sources (numpy)."""
-    out = {k: [] for k in training.BATCH_KEYS}
-    for seed in seeds:
-        scene = synthetic.make_scene(synthetic.SceneConfig(height=H, width=W, num_views=4, seed=seed))
-        ids = [0] + [s for s, _ in dict(scene.pairs)[0]][: V - 1]
-        gt = scene.depths[0]
-        dmin, dmax = scene.depth_range
-        out["images"].append(scene.images[ids].astype(np.float32) / 255.0)
-        out["K"].append(scene.K[ids].astype(np.float32))
-        out["E"].append(scene.E[ids].astype(np.float32))
-        out["depth_range"].append(np.array([dmin, dmax], np.float32))
-        out["depth_gt"].append(gt)
-        out["mask"].append((gt >= dmin) & (gt <= dmax))
-    return {k: np.stack(v) for k, v in out.items()}
+    samples = [synthetic.reference_sample(synthetic.make_scene(synthetic.SceneConfig(height=H, width=W, num_views=4,
+                                                                                     seed=seed)), 0, V)
+               for seed in seeds]
+    return {k: np.stack([s[k] for s in samples]) for k in training.BATCH_KEYS}
 
 
 def _leaves(tree):
@@ -216,6 +206,40 @@ def test_checkpoint_restores_onto_another_device_count(tiny, tmp_path):
         np.testing.assert_array_equal(a, b)
 
 
+def test_a_damaged_latest_checkpoint_is_moved_aside_and_the_one_before_restores(tiny, tmp_path):
+    manager = training.make_checkpoint_manager(tmp_path / "ckpt", CheckpointConfig(keep=3, keep_best=False))
+    one = jax.device_put(tiny.new[2], training.replicated(tiny.meshes[1]))
+    two, _ = tiny.steps[1](one, training.global_batch(tiny.batch, tiny.meshes[1]))
+    assert training.save_checkpoint(manager, one, data_step=1)
+    assert training.save_checkpoint(manager, two, data_step=2)
+    manager.wait_until_finished()
+    data_files = [f for f in (tmp_path / "ckpt" / "2").rglob("*") if f.is_file() and f.stat().st_size > 1000]
+    assert data_files
+    for f in data_files:  # a copy or a disk that lost the second half of every array file
+        f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
+    said = []
+    target = training.abstract_train_state(tiny.model, tiny.tx, tiny.meshes[1], num_views=V, height=H, width=W)
+    restored, data_step, step = training.restore_latest_intact(manager, target, log=said.append)
+    assert (step, data_step, int(restored.step)) == (1, 1, 1)
+    for a, b in zip(_leaves(restored), _leaves(one)):
+        np.testing.assert_array_equal(a, b)
+    assert len(said) == 1 and "checkpoint step 2 does not restore" in said[0]
+    assert (tmp_path / "ckpt" / "damaged" / "2").is_dir() and not (tmp_path / "ckpt" / "2").exists()
+    assert manager.all_steps() == [1]
+    assert training.save_checkpoint(manager, two, data_step=2)  # the step number is free again
+    manager.wait_until_finished()
+    assert training.restore_latest_intact(manager, target, log=said.append)[2] == 2
+    # Nothing restores: an error naming the folder; every damaged step is kept.
+    for step_dir in ("1", "2"):
+        for f in (tmp_path / "ckpt" / step_dir).rglob("*"):
+            if f.is_file() and f.stat().st_size > 1000:
+                f.write_bytes(b"")
+    with pytest.raises(ValueError, match=r"ckpt: no checkpoint restores"):
+        training.restore_latest_intact(manager, target, log=said.append)
+    assert sorted(p.name for p in (tmp_path / "ckpt" / "damaged").iterdir()) == ["1", "2"]
+    manager.close()
+
+
 def test_matcher_partition_on_the_model_params():
     cfg = config_lib.load_config(SYNTHETIC_CPU, TINY_MODEL)
     tx = training.make_optimizer(cfg.optim, steps_per_epoch=10)
@@ -300,11 +324,11 @@ def test_process_batches_partition_the_global_batch():
 
 def test_crc32c_known_values():
     # RFC 3720 (iSCSI) appendix B.4 test vectors, and the usual check value.
-    assert train_lib.crc32c(bytes(32)) == 0x8A9136AA
-    assert train_lib.crc32c(b"\xff" * 32) == 0x62A8AB43
-    assert train_lib.crc32c(bytes(range(32))) == 0x46DD794E
-    assert train_lib.crc32c(bytes(range(31, -1, -1))) == 0x113FDB5C
-    assert train_lib.crc32c(b"123456789") == 0xE3069283
+    assert run_log.crc32c(bytes(32)) == 0x8A9136AA
+    assert run_log.crc32c(b"\xff" * 32) == 0x62A8AB43
+    assert run_log.crc32c(bytes(range(32))) == 0x46DD794E
+    assert run_log.crc32c(bytes(range(31, -1, -1))) == 0x113FDB5C
+    assert run_log.crc32c(b"123456789") == 0xE3069283
 
 
 def _event_class():
@@ -339,7 +363,7 @@ def _read_events(path) -> list:
     Event = _event_class()
 
     def masked(data):
-        crc = train_lib.crc32c(data)
+        crc = run_log.crc32c(data)
         return (((crc >> 15) | (crc << 17)) + 0xA282EAD8) & 0xFFFFFFFF
 
     raw = path.read_bytes()
@@ -359,7 +383,7 @@ def _read_events(path) -> list:
 
 def test_event_writer_output_decodes(tmp_path):
     start = time.time()
-    writer = train_lib.EventWriter(tmp_path)
+    writer = run_log.EventWriter(tmp_path)
     writer.scalars(3, {"train/loss": 1.5, "val/mae": 0.1, "skipme": True})
     writer.scalars(2**40, {"train/loss": -2.25})
     writer.session_start(2)

@@ -3,8 +3,8 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
-
 from conftest import shared_path
+
 from ds_pmnet_jax import checkpoints, convert, training
 from ds_pmnet_jax import train as train_lib
 from ds_pmnet_jax.experiment import OptimConfig

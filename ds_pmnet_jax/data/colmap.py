@@ -9,7 +9,7 @@ writes ``OUT_DIR/images/{id:08d}.jpg``, ``OUT_DIR/cams/{id:08d}_cam.txt``, ``OUT
 and ``OUT_DIR/image_names.txt`` (``id name`` per line). New ids are contiguous ``0..N-1`` in
 sorted image-name order.
 
-COLMAP conventions, and how they map to ours (DESIGN.md section 1)
+COLMAP conventions, and how they map to ours (docs/design.md §1)
 -------------------------------------------------------------------
 * **Pose.** ``images.txt``/``images.bin`` store the world->camera rotation as a Hamilton unit
   quaternion ``(qw, qx, qy, qz)`` and the translation ``t``: ``x_cam = R(q) X + t`` with x right,
@@ -65,17 +65,17 @@ import dataclasses
 import math
 import os
 import re
+import shutil
 import struct
 import sys
 from collections.abc import Mapping, Sequence
 
 import cv2
 import numpy as np
+from tqdm import tqdm as _tqdm
 
 from ds_pmnet_jax import geometry
 from ds_pmnet_jax.data import io
-
-from tqdm import tqdm as _tqdm
 
 __all__ = [
     "ColmapCamera",
@@ -229,7 +229,7 @@ class Points3D:
         return self.track_image_ids[a:b], self.track_point2d_idx[a:b]
 
     @classmethod
-    def from_tracks(cls, ids, xyz, rgb, error, tracks: Sequence[Sequence[tuple[int, int]]]) -> "Points3D":
+    def from_tracks(cls, ids, xyz, rgb, error, tracks: Sequence[Sequence[tuple[int, int]]]) -> Points3D:
         """Build from per-point lists of ``(image_id, point2d_idx)``."""
         lengths = np.array([len(t) for t in tracks], np.int64)
         start = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
@@ -1195,7 +1195,9 @@ def import_colmap(
         sparse_dir: the model directory (``cameras``/``images``/``points3D`` as .bin or .txt).
         images_dir: the folder the model's image names are relative to.
         out_dir: output folder; must be empty or absent unless ``overwrite`` (which replaces our
-            files and leaves any others in place).
+            files and leaves any others in place). Everything is written into a hidden sibling
+            ``.NAME.partial`` first and moved into place only when the whole import succeeded,
+            so a failed or interrupted import leaves ``out_dir`` as it was.
         max_sources, percentiles, margin, min_points: see :func:`build_views`.
         scale: ``(W, H)``: resize every image to this size.
         max_size: resize so that the longer side is at most this (aspect kept, sizes rounded).
@@ -1239,6 +1241,34 @@ def import_colmap(
             f"e.g. {missing[0]}"
         )
 
+    final_dir = out_dir
+    out_dir = os.path.join(os.path.dirname(os.path.abspath(final_dir)), f".{os.path.basename(final_dir)}.partial")
+    shutil.rmtree(out_dir, ignore_errors=True)  # left by an import that was stopped
+    try:
+        written = _write_views(views, sources, out_dir, scale, max_size, image_ext, progress)
+    except BaseException:
+        shutil.rmtree(out_dir, ignore_errors=True)
+        raise
+    _move_into_place(out_dir, final_dir)
+    return written
+
+
+def _move_into_place(partial: str, final: str) -> None:
+    """Rename ``partial`` to ``final`` (absent or empty), or move its files over ``final``'s."""
+    if not os.path.isdir(final) or not os.listdir(final):
+        if os.path.isdir(final):
+            os.rmdir(final)
+        os.replace(partial, final)
+        return
+    for root, _, files in os.walk(partial):
+        target = os.path.join(final, os.path.relpath(root, partial))
+        os.makedirs(target, exist_ok=True)
+        for name in files:
+            os.replace(os.path.join(root, name), os.path.join(target, name))
+    shutil.rmtree(partial)
+
+
+def _write_views(views, sources, out_dir, scale, max_size, image_ext, progress) -> MVSViews:
     os.makedirs(os.path.join(out_dir, "images"), exist_ok=True)
     os.makedirs(os.path.join(out_dir, "cams"), exist_ok=True)
     intrinsics = views.intrinsics.copy()

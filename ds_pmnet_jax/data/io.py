@@ -553,10 +553,21 @@ def read_pfm(path) -> np.ndarray:
     got = len(raw) - start
     if got != expected:
         kind = "truncated" if got < expected else "has trailing bytes"
-        raise _fail(path, None, f"PFM data {kind}: expected {expected} bytes for {width}x{height}x{channels}, got {got}")
+        raise _fail(path, None,
+                    f"PFM data {kind}: expected {expected} bytes for {width}x{height}x{channels}, got {got}")
     data = np.frombuffer(raw, dtype=dtype, count=width * height * channels, offset=start)
     shape = (height, width) if channels == 1 else (height, width, 3)
     return np.ascontiguousarray(np.flipud(data.reshape(shape)).astype(np.float32))
+
+
+def pfm_problem(path) -> str | None:
+    """Why the PFM at ``path`` cannot be read whole (``read_pfm``'s error), or None when it can:
+    for deciding whether an existing output may be kept."""
+    try:
+        read_pfm(path)
+    except (ValueError, OSError) as e:
+        return str(e)
+    return None
 
 
 def write_pfm(path, array, *, little_endian: bool = True) -> None:

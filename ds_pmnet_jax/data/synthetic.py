@@ -8,7 +8,7 @@ as float32. Colours are albedo textures defined in each primitive's own 3D frame
 sinusoids, optional checkerboard) times Lambertian shading from one fixed directional light,
 so a surface point has the same colour in every view.
 
-Conventions are the package's (DESIGN.md §1, ``ds_pmnet_jax.geometry``): ``K`` 3x3 for the
+Conventions are the package's (docs/design.md §1, ``ds_pmnet_jax.geometry``): ``K`` 3x3 for the
 image as stored, pixel centres at integer ``(x, y)``, ``E`` 4x4 world->camera,
 ``x_cam = R X + t``, x right, y down, z forward; depth is camera z. The world frame is that of
 an unjittered view 0: the scene centre is the origin, +y points down (the floor is at
@@ -26,6 +26,7 @@ import argparse
 import dataclasses
 import json
 import pathlib
+import shutil
 import sys
 import time
 from dataclasses import dataclass
@@ -52,6 +53,7 @@ __all__ = [
     "pair_scores",
     "pairs_from_scores",
     "write_scene",
+    "reference_sample",
     "surface_samples",
     "scene_seed",
     "make_dataset",
@@ -71,7 +73,7 @@ class SceneConfig:
     """Every knob of the generator. Lengths are scene units, angles degrees, colours in [0, 1].
 
     Image and cameras:
-      height, width: image size in pixels, multiples of 8 (DESIGN.md §1).
+      height, width: image size in pixels, multiples of 8 (docs/design.md §1).
       num_views: N >= 1; view 0 is the reference at the centre of the arc/grid.
       fov_x_deg: horizontal field of view; fx = fy, principal point at the image centre
         ``((W - 1) / 2, (H - 1) / 2)``.
@@ -770,6 +772,25 @@ def write_scene(scene: Scene, out_dir) -> pathlib.Path:
     return out
 
 
+def reference_sample(scene: Scene, ref_id: int = 0, num_views: int = 3) -> dict:
+    """One training or inference sample of ``scene`` in memory, without the file round trip:
+    view ``ref_id`` and its ``num_views - 1`` best sources of ``scene.pairs``.
+
+    Returns numpy arrays: ``images [V, H, W, 3]`` float32 in [0, 1], ``K [V, 3, 3]``, ``E [V, 4,
+    4]``, ``depth_range [2]`` float32, ``depth_gt [H, W]`` float32 (exact), ``mask [H, W]`` (GT
+    inside the depth range) and ``view_ids [V]``.
+    """
+    sources = [s for s, _ in dict(scene.pairs)[ref_id]][: num_views - 1]
+    if len(sources) < num_views - 1:
+        raise ValueError(f"reference_sample: view {ref_id} has {len(sources)} sources, {num_views - 1} asked")
+    ids = [ref_id] + sources
+    gt = scene.depths[ref_id].astype(np.float32)
+    dmin, dmax = scene.depth_range
+    return {"images": scene.images[ids].astype(np.float32) / 255.0, "K": scene.K[ids].astype(np.float32),
+            "E": scene.E[ids].astype(np.float32), "depth_range": np.array([dmin, dmax], np.float32),
+            "depth_gt": gt, "mask": (gt >= dmin) & (gt <= dmax), "view_ids": np.asarray(ids)}
+
+
 def surface_samples(scene: Scene, *, spacing: float | None = None, count: int | None = None, seed: int = 0,
                     with_colors: bool = False):
     """Ground-truth surface points: every view's valid GT depth back-projected to world.
@@ -788,7 +809,8 @@ def surface_samples(scene: Scene, *, spacing: float | None = None, count: int | 
     points, colors = [], []
     for v in range(n):
         valid = scene.depths[v] > 0
-        points.append(geometry.backproject(grid[valid], scene.depths[v][valid].astype(np.float64), scene.K[v], scene.E[v]))
+        points.append(geometry.backproject(grid[valid], scene.depths[v][valid].astype(np.float64), scene.K[v],
+                                           scene.E[v]))
         colors.append(scene.images[v][valid])
     points = np.concatenate(points)
     colors = np.concatenate(colors)
@@ -823,13 +845,25 @@ def make_dataset(out_root, num_scenes: int, seed: int = 0, config: SceneConfig |
 
     Scene k uses ``config`` with ``seed = scene_seed(seed, k)``. Also writes ``scene_list.txt``
     (one folder name per line) and ``synthetic_config.json`` (the config and the scene seeds).
+    Everything is written into a hidden sibling ``.NAME.partial`` and renamed into place at the
+    end, so an interrupted run leaves no half-written set, and a rerun starts over.
 
     Returns:
       The scene folders.
+
+    Raises:
+      ValueError: ``out_root`` exists and is not an empty folder (stale scenes would mix with
+        the new ones).
     """
     config = SceneConfig() if config is None else config
     root = pathlib.Path(out_root)
-    root.mkdir(parents=True, exist_ok=True)
+    if root.exists() and (not root.is_dir() or any(root.iterdir())):
+        raise ValueError(f"{root}: exists and is not an empty folder; synthetic scenes are written into a new or "
+                         "empty folder (remove it, or choose another)")
+    partial = root.with_name(f".{root.name}.partial")
+    if partial.exists():
+        shutil.rmtree(partial)  # left by a run that was stopped
+    partial.mkdir(parents=True)
     indices = range(int(num_scenes))
     if progress:
         from tqdm import tqdm  # only the CLI needs it
@@ -839,11 +873,15 @@ def make_dataset(out_root, num_scenes: int, seed: int = 0, config: SceneConfig |
     for k in indices:
         seeds.append(scene_seed(seed, k))
         scene = make_scene(dataclasses.replace(config, seed=seeds[-1]))
-        dirs.append(write_scene(scene, root / f"scene_{k:04d}"))
-    (root / "scene_list.txt").write_text("".join(f"{d.name}\n" for d in dirs))
-    meta = {"seed": int(seed), "num_scenes": int(num_scenes), "config": dataclasses.asdict(config), "scene_seeds": seeds}
-    (root / "synthetic_config.json").write_text(json.dumps(meta, indent=1) + "\n")
-    return dirs
+        dirs.append(write_scene(scene, partial / f"scene_{k:04d}").name)
+    (partial / "scene_list.txt").write_text("".join(f"{d}\n" for d in dirs))
+    meta = {"seed": int(seed), "num_scenes": int(num_scenes), "config": dataclasses.asdict(config),
+            "scene_seeds": seeds}
+    (partial / "synthetic_config.json").write_text(json.dumps(meta, indent=1) + "\n")
+    if root.exists():
+        root.rmdir()
+    partial.rename(root)
+    return [root / d for d in dirs]
 
 
 def main(argv=None) -> int:
@@ -861,7 +899,10 @@ def main(argv=None) -> int:
     except ValueError as e:
         parser.error(str(e))
     start = time.perf_counter()
-    make_dataset(args.out_dir, args.num_scenes, args.seed, config, progress=True)
+    try:
+        make_dataset(args.out_dir, args.num_scenes, args.seed, config, progress=True)
+    except ValueError as e:
+        parser.exit(2, f"{parser.prog}: error: {e}\n")
     elapsed = time.perf_counter() - start
     print(f"wrote {args.num_scenes} scenes x {config.num_views} views to {args.out_dir} in {elapsed:.1f} s",
           file=sys.stderr)

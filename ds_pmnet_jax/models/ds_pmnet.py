@@ -1,4 +1,4 @@
-"""DS-PMNet: learned PatchMatch with deformable hypothesis sampling (DESIGN.md §2-§6).
+"""DS-PMNet: learned PatchMatch with deformable hypothesis sampling (docs/design.md §2-§6).
 
 The four scales (1/8, 1/4, 1/2, 1) are unrolled with static shapes, one PatchMatch iteration
 per scale:
@@ -131,7 +131,8 @@ class DSPMNetConfig:
             raise ValueError(f"DSPMNetConfig.m1 {self.m1} exceeds num_neighbors M = {self.num_neighbors}")
         for c, g in zip(self.feature_channels, self.groups):
             if c % g:
-                raise ValueError(f"DSPMNetConfig.groups {self.groups} must divide feature_channels {self.feature_channels}")
+                raise ValueError(f"DSPMNetConfig.groups {self.groups} must divide feature_channels "
+                                 f"{self.feature_channels}")
         if self.num_neighbors % 8:
             raise ValueError(f"DSPMNetConfig.num_neighbors must be a multiple of 8, got {self.num_neighbors}")
 
@@ -194,7 +195,8 @@ class DSPMNet(nn.Module):
         if cfg.propagation == "plane_flow":
             f1, f2, f3 = PlaneIndicator(cfg.num_neighbors, cfg.base_dilation, cfg.corr_radius, cfg.decoder_width,
                                         cfg.decoder_blocks, cfg.decoder_slope, cfg.flow_upsample,
-                                        cfg.decoder_norm, name="plane_indicator")(tuple(f[:, 0] for f in feats[:3]), train)
+                                        cfg.decoder_norm, name="plane_indicator")(
+                tuple(f[:, 0] for f in feats[:3]), train)
             flows = (f1, f2, f3, 2.0 * upsample_flow(f3, 2, cfg.flow_upsample))
         else:
             flows = tuple(fixed_flow(pattern, batch, h, w, level) for level, (h, w) in enumerate(sizes, start=1))
@@ -212,7 +214,8 @@ class DSPMNet(nn.Module):
                 sigma_up = samplers.upsample_nearest(jax.lax.stop_gradient(e_sigma2))
                 prev_unit = cfg.unit(level - 1)
                 if cfg.perturbation == "laplace":
-                    parts = [samplers.laplace_perturbation(mu_up, sigma_up * prev_unit, cfg.eps[level - 1], cfg.m2[level - 1])]
+                    parts = [samplers.laplace_perturbation(mu_up, sigma_up * prev_unit, cfg.eps[level - 1],
+                                                           cfg.m2[level - 1])]
                 else:
                     half = cfg.eps[level - 1] * cfg.uniform_kappa * prev_unit
                     parts = [samplers.uniform_perturbation(mu_up, half, cfg.m2[level - 1])]

@@ -46,8 +46,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ds_pmnet_jax import costs, geometry, samplers
+from ds_pmnet_jax.layers import Conv3dBnReLU, ConvBnReLU, ConvTranspose2d, batch_norm, conv
 from ds_pmnet_jax.modules.features import FeaturePyramid
-from ds_pmnet_jax.layers import ConvBnReLU, Conv3dBnReLU, ConvTranspose2d, batch_norm, conv
 
 STAGES = (3, 2, 1)  # coarse to fine; stage s is at 1 / 2**s of the input
 FEATURE_CHANNELS = {3: 64, 2: 32, 1: 16}

@@ -1,7 +1,7 @@
 """The feature pyramid ``F_theta`` (eq. 1).
 
 PatchmatchNet's FeatureNet trunk with a top-down path of 64 channels. With the default four
-levels it gives DS-PMNet's pyramid as DESIGN.md §2 reads the paper: channels
+levels it gives DS-PMNet's pyramid as docs/design.md §2 reads the paper: channels
 ``(64, 32, 16, 8)`` at 1/8, 1/4, 1/2 and 1. With ``channels=(64, 32, 16)`` it is exactly
 PatchmatchNet's three-output FeatureNet (same layers, same parameter names).
 """

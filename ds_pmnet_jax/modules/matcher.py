@@ -1,4 +1,4 @@
-"""The Probabilistic Matcher ``M_theta`` (DESIGN.md §4) for one scale.
+"""The Probabilistic Matcher ``M_theta`` (docs/design.md §4) for one scale.
 
 Per source view: group-wise correlation of the reference features with the source features
 warped to every per-pixel hypothesis, the uncertainty branch giving the Laplace mixture
@@ -18,7 +18,6 @@ import jax.numpy as jnp
 
 from ds_pmnet_jax import costs, geometry, samplers
 from ds_pmnet_jax.layers import Conv3d, Conv3dBnReLU, PointwiseConv3dBnReLU, conv
-
 
 LAYOUTS = ("auto", "groups_first", "groups_last")
 
@@ -177,6 +176,9 @@ class ProbabilisticMatcher(nn.Module):
             split_rngs={"params": False},
             in_axes=(0, nn.broadcast, nn.broadcast, nn.broadcast, nn.broadcast),
             out_axes=0,
+            # Training unrolls the few source views: the gradient then needs no per-iteration
+            # residual stacks, which the scan writes and reads back with dynamic slices.
+            unroll=src_features.shape[1] if carry_stats else 1,
         )
         layout = resolve_layout(self.layout, train)
         step = scan(self.groups, self.uncertainty_channels, self.sigma1, self.radius, self.squared, self.min_z,

@@ -1,4 +1,4 @@
-"""The Plane Indicator ``P_theta`` (DESIGN.md §3): intra-view correlation pyramid and the
+"""The Plane Indicator ``P_theta`` (docs/design.md §3): intra-view correlation pyramid and the
 densely connected plane-flow decoder, giving plane flow fields at every scale.
 
 Flow fields are ``[B, M, H_l, W_l, 2]``: for each of the M neighbours, the offset ``(dx, dy)``

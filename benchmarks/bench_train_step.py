@@ -1,0 +1,238 @@
+"""Training-step benchmark: compile time and step time of the jitted training step, against a
+baseline measured in the same run, and where the step's time goes.
+
+    python benchmarks/bench_train_step.py                                  # configs/synthetic_cpu.py
+    python benchmarks/bench_train_step.py --baseline-tree /tmp/base        # + an older checkout
+    python benchmarks/bench_train_step.py --variant model.matcher_layout=groups_first
+    python benchmarks/bench_train_step.py --profile 25                     # the 25 costliest ops
+
+Every measurement runs in its own process, one after the other, on one fixed batch of the
+config's synthetic scenes (``data.synthetic``: the step's cost does not depend on the pixels).
+``--baseline-tree`` imports the package from another checkout (for instance ``git worktree add
+/tmp/base <commit>``), so "x times faster than before" is a ratio from one run on one CPU.
+``--variant`` runs the same tree with config overrides. The table's header names the CPU and
+its vector extensions; a measurement during which other processes used the CPU (the process's
+CPU time below ``--min-cpu-share`` of the machine's busy time) is repeated, and the count of
+discarded runs is printed.
+
+``--profile N`` traces a few steps with ``jax.profiler`` and prints the N XLA operations that
+took the most time, each with the source line and the Flax module path it came from.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import subprocess
+import sys
+import time
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def cpu_description() -> str:
+    """``"AMD EPYC 7B13 (avx2, fma)"``: the model name and the wide vector extensions."""
+    name, flags = "unknown CPU", set()
+    try:
+        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name" and name == "unknown CPU":
+                name = value.strip()
+            elif key.strip() == "flags" and not flags:
+                flags = set(value.split())
+    except OSError:
+        pass
+    wide = [f for f in ("avx512f", "avx512_bf16", "avx512_vnni", "amx_bf16", "avx2", "fma") if f in flags]
+    return f"{name} ({', '.join(wide) or 'no AVX'}), {os.cpu_count()} cores"
+
+
+def _busy_jiffies() -> int:
+    fields = pathlib.Path("/proc/stat").read_text().splitlines()[0].split()[1:]
+    values = [int(v) for v in fields]
+    return sum(values) - values[3] - values[4]  # everything but idle and iowait
+
+
+def _batch(cfg):
+    import dataclasses
+
+    import numpy as np
+
+    from ds_pmnet_jax import training
+    from ds_pmnet_jax.data import synthetic
+
+    samples = [synthetic.reference_sample(synthetic.make_scene(dataclasses.replace(
+        cfg.data.synthetic.scene_config(), seed=seed)), 0, cfg.data.num_views) for seed in range(cfg.optim.batch_size)]
+    return {k: np.stack([s[k] for s in samples]) for k in training.BATCH_KEYS}
+
+
+def _profile_table(trace_dir: str, hlo_text: str, top: int) -> list[dict]:
+    """The ``top`` XLA operations by total time in the trace, with their HLO metadata."""
+    import re
+
+    import jax
+
+    meta = {}
+    for line in hlo_text.splitlines():
+        m = re.match(r"\s*(?:ROOT )?%?([\w.\-]+) = .*metadata=\{([^}]*)\}", line)
+        if m:
+            fields = dict(re.findall(r'(\w+)="?([^" ]*(?: [^=" ]+)*)"?', m.group(2)))
+            meta[m.group(1)] = fields
+    files = list(pathlib.Path(trace_dir).rglob("*.xplane.pb"))
+    data = jax.profiler.ProfileData.from_file(str(files[0]))
+    totals: dict[str, list] = {}
+    for plane in data.planes:
+        for line in plane.lines:
+            for event in line.events:
+                entry = totals.setdefault(event.name, [0.0, 0])
+                entry[0] += event.duration_ns
+                entry[1] += 1
+    skip = {"jit", "PjitFunction", "ExecuteHelper"}
+    rows = []
+    for name, (ns, count) in totals.items():
+        if name in meta or not any(s in name for s in skip):
+            m = meta.get(name, {})
+            if not m:
+                continue
+            rows.append({"op": name, "ms": ns / 1e6, "count": count, "op_name": m.get("op_name", ""),
+                         "source": f"{m.get('source_file', '?').split('/')[-1]}:{m.get('source_line', '?')}"})
+    rows.sort(key=lambda r: -r["ms"])
+    return rows[:top]
+
+
+def child(args) -> dict:
+    tree = pathlib.Path(args.tree).resolve()
+    sys.path.insert(0, str(tree))
+    os.chdir(tree)
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from ds_pmnet_jax import config as config_lib
+    from ds_pmnet_jax import runtime, training
+    from ds_pmnet_jax.models import build_model
+
+    cfg = config_lib.apply_overrides(config_lib.load_config(pathlib.Path(args.config)), args.override)
+    if hasattr(runtime, "add_xla_flags"):  # as train.py does (older trees have no such setting)
+        runtime.add_xla_flags(cfg.train.xla_flags)
+    runtime.enable_compilation_cache(None if args.cache else "")
+    batch = _batch(cfg)
+    model = build_model(cfg.model)
+    steps_per_epoch = 100
+    tx = training.make_optimizer(cfg.optim, steps_per_epoch)
+    mesh = training.make_mesh()
+    height, width = batch["images"].shape[2:4]
+    state = training.create_train_state(model, tx, jax.random.key(cfg.seed), mesh, num_views=cfg.data.num_views,
+                                        height=height, width=width)
+    step = training.make_train_step(model, tx, cfg.loss, jax.random.key(1), mesh)
+    gbatch = training.global_batch(batch, mesh)
+    t0 = time.perf_counter()
+    compiled = step.lower(state, gbatch).compile()
+    compile_s = time.perf_counter() - t0
+    state, metrics = compiled(state, gbatch)
+    jax.block_until_ready(metrics)
+    # The first step from the same initial state and batch: equal across runs up to float32
+    # rounding when the variants compute the same function.
+    first = {"loss": float(metrics["loss"]), "grad_norm": float(metrics["grad_norm"])}
+    times = []
+    for _ in range(args.runs):
+        t0 = time.perf_counter()
+        state, metrics = compiled(state, gbatch)
+        jax.block_until_ready(metrics)
+        times.append(time.perf_counter() - t0)
+    out = {"compile_s": compile_s, "step_s": float(np.median(times)), "times": times, **first}
+    if args.profile:
+        trace_dir = pathlib.Path(args.profile_dir) / f"run{os.getpid()}"  # one trace per child
+        with jax.profiler.trace(str(trace_dir)):
+            for _ in range(2):
+                state, metrics = compiled(state, gbatch)
+            jax.block_until_ready(metrics)
+        hlo = compiled.as_text()
+        (trace_dir / "step.hlo.txt").write_text(hlo)  # to read a fusion's body by its name
+        out["profile"] = _profile_table(str(trace_dir), hlo, args.profile)
+    del jnp
+    return out
+
+
+def run_child(tree: str, config: str, overrides: list[str], ns) -> dict:
+    cmd = [sys.executable, __file__, "--child", "--tree", tree, "--config", config, "--runs", str(ns.runs)]
+    cmd += ["--profile", str(ns.profile), "--profile-dir", ns.profile_dir] if ns.profile else []
+    cmd += ["--cache"] if ns.cache else []
+    cmd += [f"--override={o}" for o in overrides]
+    env = dict(os.environ, PYTHONPATH=tree)
+    for attempt in range(ns.attempts):
+        busy0, usage0 = _busy_jiffies(), os.times()
+        proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+        busy1, usage1 = _busy_jiffies(), os.times()
+        if proc.returncode:
+            raise RuntimeError(f"{tree} {overrides}: the child failed\n{proc.stderr[-3000:]}")
+        result = json.loads(proc.stdout.strip().splitlines()[-1])
+        ticks = os.sysconf("SC_CLK_TCK")
+        own = (usage1.children_user + usage1.children_system - usage0.children_user - usage0.children_system)
+        share = own / max((busy1 - busy0) / ticks, 1e-9)
+        result["cpu_share"] = share
+        result["discarded"] = attempt
+        if share >= ns.min_cpu_share:
+            return result
+        print(f"  discarded a run of {tree} {overrides}: it had {share:.0%} of the machine's busy CPU time",
+              file=sys.stderr)
+    result["noisy"] = True
+    return result
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", default="configs/synthetic_cpu.py")
+    p.add_argument("--override", action="append", default=[], help="a config override for every run")
+    p.add_argument("--variant", action="append", default=[],
+                   help="another run of this tree with these overrides (comma-separated key=value)")
+    p.add_argument("--baseline-tree", default="", help="a checkout to measure first, as the baseline")
+    p.add_argument("--runs", type=int, default=5, help="timed steps after the first (median)")
+    p.add_argument("--profile", type=int, default=0, help="print the N costliest XLA operations")
+    p.add_argument("--profile-dir", default="/tmp/ds_pmnet_step_trace")
+    p.add_argument("--cache", action="store_true", help="use the persistent compilation cache")
+    p.add_argument("--attempts", type=int, default=3)
+    p.add_argument("--min-cpu-share", type=float, default=0.9)
+    p.add_argument("--json", default="")
+    p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--tree", default=str(ROOT), help=argparse.SUPPRESS)
+    ns = p.parse_args(argv)
+    if ns.child:
+        print(json.dumps(child(ns)))
+        return 0
+    config = str((ROOT / ns.config).resolve()) if not os.path.isabs(ns.config) else ns.config
+    runs = []
+    if ns.baseline_tree:
+        runs.append((f"baseline ({ns.baseline_tree})", ns.baseline_tree, list(ns.override)))
+    runs.append(("this tree", str(ROOT), list(ns.override)))
+    for v in ns.variant:
+        runs.append((f"this tree, {v}", str(ROOT), list(ns.override) + v.split(",")))
+    print(f"training step, {ns.config} {' '.join(ns.override)}; CPU: {cpu_description()}")
+    results = []
+    for label, tree, overrides in runs:
+        print(f"measuring {label} (compiling...)", file=sys.stderr, flush=True)
+        r = run_child(tree, config, overrides, ns)
+        r["label"] = label
+        results.append(r)
+    base = results[0]
+    print(f"| run | compile (s) | step (s, median of {ns.runs}) | speed-up | first loss | first grad norm "
+          "| discarded |")
+    print("|---|---|---|---|---|---|---|")
+    for r in results:
+        noisy = " (noisy)" if r.get("noisy") else ""
+        print(f"| {r['label']} | {r['compile_s']:.1f} | {r['step_s']:.3f}{noisy} | "
+              f"{base['step_s'] / r['step_s']:.2f}x | {r['loss']:.6g} | {r['grad_norm']:.6g} | {r['discarded']} |")
+    for r in results:
+        if "profile" in r:
+            total = sum(x["ms"] for x in r["profile"])
+            print(f"\n{r['label']}: the costliest XLA operations over 2 steps ({total:.0f} ms in these)")
+            for x in r["profile"]:
+                print(f"{x['ms']:9.1f} ms {x['count']:4d}x  {x['op'][:28]:28s} {x['source']:26s} {x['op_name'][-90:]}")
+    if ns.json:
+        pathlib.Path(ns.json).write_text(json.dumps({"cpu": cpu_description(), "runs": results}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
