@@ -92,6 +92,9 @@ def main(argv=None) -> int:
             continue
         rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
         print(f"done {size}", file=sys.stderr)
+    from ds_pmnet_jax import runtime
+
+    print(f"CPU: {runtime.cpu_description()}")
     print("| model | input (WxH, views) | params | compile (s) | forward (s) | peak RSS (MiB) "
           "| forward / torch PMNet 800x600 | RSS / torch PMNet 800x600 |")
     print("|---|---|---|---|---|---|---|---|")

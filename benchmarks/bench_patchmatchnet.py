@@ -156,7 +156,10 @@ def main(argv=None) -> int:
                      f"{cells(r['peak_rss_MiB'], ref.get('peak_rss_MiB'), '.0f')} |")
     print()
     print("\n".join(lines))
-    print(f"\nours: JAX {results[0]['jax']} on {results[0]['devices']} ({results[0]['cpus']} CPUs), "
+    from ds_pmnet_jax import runtime
+
+    print(f"\nCPU: {runtime.cpu_description()}")
+    print(f"ours: JAX {results[0]['jax']} on {results[0]['devices']} ({results[0]['cpus']} CPUs), "
           f"{args.runs} timed forwards per process; official: torch 2.13.0+cpu, 2 threads (perf_cpu.json)")
     if args.json:
         pathlib.Path(args.json).write_text(json.dumps(results, indent=2) + "\n")

@@ -32,22 +32,6 @@ import time
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
-def cpu_description() -> str:
-    """``"AMD EPYC 7B13 (avx2, fma)"``: the model name and the wide vector extensions."""
-    name, flags = "unknown CPU", set()
-    try:
-        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
-            key, _, value = line.partition(":")
-            if key.strip() == "model name" and name == "unknown CPU":
-                name = value.strip()
-            elif key.strip() == "flags" and not flags:
-                flags = set(value.split())
-    except OSError:
-        pass
-    wide = [f for f in ("avx512f", "avx512_bf16", "avx512_vnni", "amx_bf16", "avx2", "fma") if f in flags]
-    return f"{name} ({', '.join(wide) or 'no AVX'}), {os.cpu_count()} cores"
-
-
 def _busy_jiffies() -> int:
     fields = pathlib.Path("/proc/stat").read_text().splitlines()[0].split()[1:]
     values = [int(v) for v in fields]
@@ -88,13 +72,10 @@ def _profile_table(trace_dir: str, hlo_text: str, top: int) -> list[dict]:
                 entry = totals.setdefault(event.name, [0.0, 0])
                 entry[0] += event.duration_ns
                 entry[1] += 1
-    skip = {"jit", "PjitFunction", "ExecuteHelper"}
-    rows = []
+    rows = []  # only XLA operations: host-side events (jit dispatch and the like) have no HLO metadata
     for name, (ns, count) in totals.items():
-        if name in meta or not any(s in name for s in skip):
-            m = meta.get(name, {})
-            if not m:
-                continue
+        m = meta.get(name)
+        if m:
             rows.append({"op": name, "ms": ns / 1e6, "count": count, "op_name": m.get("op_name", ""),
                          "source": f"{m.get('source_file', '?').split('/')[-1]}:{m.get('source_line', '?')}"})
     rows.sort(key=lambda r: -r["ms"])
@@ -201,6 +182,9 @@ def main(argv=None) -> int:
     if ns.child:
         print(json.dumps(child(ns)))
         return 0
+    # Here, not at the top: the child imports the package from the tree it measures.
+    from ds_pmnet_jax import runtime
+
     config = str((ROOT / ns.config).resolve()) if not os.path.isabs(ns.config) else ns.config
     runs = []
     if ns.baseline_tree:
@@ -208,7 +192,7 @@ def main(argv=None) -> int:
     runs.append(("this tree", str(ROOT), list(ns.override)))
     for v in ns.variant:
         runs.append((f"this tree, {v}", str(ROOT), list(ns.override) + v.split(",")))
-    print(f"training step, {ns.config} {' '.join(ns.override)}; CPU: {cpu_description()}")
+    print(f"training step, {ns.config} {' '.join(ns.override)}; CPU: {runtime.cpu_description()}")
     results = []
     for label, tree, overrides in runs:
         print(f"measuring {label} (compiling...)", file=sys.stderr, flush=True)
@@ -230,7 +214,7 @@ def main(argv=None) -> int:
             for x in r["profile"]:
                 print(f"{x['ms']:9.1f} ms {x['count']:4d}x  {x['op'][:28]:28s} {x['source']:26s} {x['op_name'][-90:]}")
     if ns.json:
-        pathlib.Path(ns.json).write_text(json.dumps({"cpu": cpu_description(), "runs": results}, indent=1))
+        pathlib.Path(ns.json).write_text(json.dumps({"cpu": runtime.cpu_description(), "runs": results}, indent=1))
     return 0
 
 

@@ -130,6 +130,17 @@ def to_dict(cfg: Any) -> Any:
     return cfg
 
 
+def flatten(tree: Any, prefix: str = "") -> dict:
+    """A nested dict (e.g. :func:`to_dict` output) as ``{"a.b": leaf}``: how a difference
+    between two configs is named."""
+    if not isinstance(tree, dict):
+        return {prefix: tree}
+    out = {}
+    for k, v in tree.items():
+        out.update(flatten(v, f"{prefix}.{k}" if prefix else str(k)))
+    return out
+
+
 def from_dict(cls: type, data: dict) -> Any:
     """Rebuild a dataclass of type ``cls`` from :func:`to_dict` output (lists become tuples)."""
     kwargs = {}

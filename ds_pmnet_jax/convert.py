@@ -50,6 +50,8 @@ def read_state_dict(path) -> dict[str, np.ndarray]:
     """
     path = pathlib.Path(path)
     if path.suffix == ".npz":
+        if path.is_dir():
+            raise ValueError(f"{path}: a folder, not a .npz file")
         if not path.is_file():
             raise ValueError(f"{path}: no such file")
         try:

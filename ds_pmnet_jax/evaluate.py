@@ -9,7 +9,9 @@ Usage (the top-level ``evaluate.py`` calls :func:`main`)::
     python evaluate.py --config ... --checkpoint WORKDIR --root DATA --scenes scans.txt --out OUT
 
 Per scene, into ``OUT/<scene>/``: :func:`ds_pmnet_jax.inference.infer_scene` for every view
-(resumable: views already done are not run again), then fusion with the config's preset
+(resumable: a view already done with the same settings, weights and input files, as its
+``made_by/`` record says, is not run again; one made otherwise stops the run before anything is
+computed, naming the differences, and ``--overwrite`` computes such views again), then fusion with the config's preset
 (``fused.ply``), then depth metrics where ``depth_gt/`` exists (``metrics.json``, per view and
 pooled over the scene's valid pixels), and ``report.json`` (failures, notes, timings, the
 scene's summary row and the fingerprint of the config and weights that made it). Then
@@ -18,8 +20,9 @@ scene's summary row and the fingerprint of the config and weights that made it).
 scene evaluated into ``OUT`` before with the same fingerprint (a rerun replaces a scene's row;
 scenes made with another config or other weights are left out and named). Scene folders must
 have distinct names (their outputs go to ``OUT/<name>``): a clash stops the run before anything
-is computed (exit status 2). Failures are listed at the end; the exit status is non-zero only
-when no scene produced any depth map.
+is computed (exit status 2), as do arguments or scenes that cannot be used at all (checked before
+random weights are compiled). Failures are listed at the end; the exit status is 1 when no scene
+produced any depth map, 3 with ``--strict`` when any view or scene failed, else 0.
 
 The model config comes from the checkpoint's ``model_config.json`` with ``--checkpoint`` (the
 config file's ``model`` section is replaced by it), from the config file with ``--init random``;
@@ -149,22 +152,71 @@ def _plain(value):
 _ROW_NEUTRAL_FIELDS = ("pictures", "error_max", "skip_existing")
 
 
-def results_fingerprint(cfg: EvalConfig, variables) -> str:
+def results_fingerprint(cfg: EvalConfig, variables, weights: str | None = None) -> str:
     """SHA-256 (hex) of what a scene's summary row depends on besides the scene itself.
 
     That is the resolved config less ``pictures``, ``error_max`` and ``skip_existing``, and the
-    weights: every leaf's tree path, dtype, shape and bytes. Two runs with equal fingerprints make
-    comparable rows, so a summary may hold rows of both.
+    weights (``weights``: their :func:`ds_pmnet_jax.inference.weights_digest`, computed when
+    None). Two runs with equal fingerprints make comparable rows, so a summary may hold rows of both.
     """
     conf = config_lib.to_dict(cfg)
     for name in _ROW_NEUTRAL_FIELDS:
         conf.pop(name)
     digest = hashlib.sha256(json.dumps(conf, sort_keys=True, default=repr).encode())
-    for path, leaf in jax.tree_util.tree_flatten_with_path(variables)[0]:
-        a = np.ascontiguousarray(np.asarray(leaf))
-        digest.update(f"{jax.tree_util.keystr(path)}|{a.dtype.str}|{a.shape}".encode())
-        digest.update(a.tobytes())
+    digest.update((weights or inference.weights_digest(variables)).encode())
     return digest.hexdigest()
+
+
+# EvalConfig fields that shape a view's depth and confidence maps (with the model, the weights
+# and the view's input files); fusion and metrics are computed again on every run.
+_MAPS_FIELDS = ("num_views", "height", "width", "seed", "cams_dir", "images_dir", "num_depth", "depth_line", "draws")
+
+
+def maps_settings(cfg: EvalConfig, weights: str) -> dict:
+    """The JSON dict of everything besides the inputs that shapes a view's maps: the model
+    config, the weights digest ``weights`` and the :data:`_MAPS_FIELDS` (the official draws'
+    seed and offset with ``draws="official_eval"``). :func:`ds_pmnet_jax.inference.infer_scene`
+    records it per view, and a rerun skips a view only when it is unchanged."""
+    settings = {"model": config_lib.to_dict(cfg.model), "weights_sha256": weights}
+    settings.update({name: getattr(cfg, name) for name in _MAPS_FIELDS})
+    if cfg.draws == "official_eval":
+        settings.update(draw_seed=cfg.draw_seed, draw_offset=cfg.draw_offset)
+    return json.loads(json.dumps(settings))
+
+
+def _check_outputs_current(cfg: EvalConfig, scene_dirs, out: pathlib.Path, made_by: dict) -> None:
+    """Raise ``ValueError`` when a scene's folder in ``out`` holds views that ``made_by`` would
+    not make as they are (other settings, weights or input files): resuming would pass them off
+    as this run's. Nothing is computed or written before this check."""
+    problems = []
+    for scene_dir in scene_dirs:
+        if not (out / scene_dir.name).is_dir():
+            continue
+        try:
+            reader = _reader(cfg, scene_dir)
+        except ValueError:
+            continue  # reported with the scene's other errors when the run reaches it
+        found = inference.outputs_made_otherwise(reader, out / scene_dir.name, made_by)
+        if found:
+            views = sorted({v for vids in found.values() for v in vids})
+            lines = [f"{line} ({_view_list(vids)})" for line, vids in list(found.items())[:8]]
+            more = f"; and {len(found) - 8} more" if len(found) > 8 else ""
+            problems.append(f"{out / scene_dir.name}: {len(views)} view(s) were made otherwise: "
+                            + "; ".join(lines) + more)
+    if problems:
+        raise ValueError("\n".join(problems) + "\nnothing was computed: pass --overwrite to compute those views "
+                         "again (or skip_existing=False), or give another --out")
+
+
+def _view_list(vids: list[int]) -> str:
+    shown = ", ".join(map(str, vids[:6]))
+    return f"view {shown}" if len(vids) == 1 else f"views {shown}{', ...' if len(vids) > 6 else ''}"
+
+
+def _reader(cfg: EvalConfig, scene_dir) -> inference.SceneReader:
+    return inference.SceneReader(scene_dir, num_views=cfg.num_views, height=cfg.height, width=cfg.width,
+                                 cams_dir=cfg.cams_dir, images_dir=cfg.images_dir, num_depth=cfg.num_depth,
+                                 views=cfg.views, depth_line=cfg.depth_line)
 
 
 def _read_outputs(out_dir: pathlib.Path, view_ids, use_mask: bool, report: inference.SceneReport):
@@ -179,7 +231,7 @@ def _read_outputs(out_dir: pathlib.Path, view_ids, use_mask: bool, report: infer
             cam = io.read_cam(paths["cam"], convention="min_max")  # our own output: always MIN MAX
             cams[vid] = (cam.intrinsic, cam.extrinsic)
             if use_mask and paths["mask"].is_file():
-                masks[vid] = io.read_image(paths["mask"])[:, :, 0] > 127
+                masks[vid] = layouts.read_mask_png(paths["mask"])
         except (ValueError, OSError) as e:
             report.failures.append(inference.ViewFailure(vid, "fusion input", str(out_dir), str(e)))
             for table in (depths, confidences, images, cams, masks):
@@ -211,8 +263,7 @@ def _depth_metrics(cfg: EvalConfig, reader: inference.SceneReader, out_dir: path
             report.failures.append(inference.ViewFailure(
                 vid, "metrics", str(reader.gt_path(vid)), f"GT at {gt.shape} but the depth map is {pred.shape}"))
             continue
-        in_range = (gt >= np.float32(cam.depth_min)) & (gt <= np.float32(cam.depth_max))
-        gt = np.where(in_range, gt, 0.0).astype(np.float32)
+        gt = np.where(layouts.depth_in_range(gt, cam.depth_min, cam.depth_max), gt, 0.0).astype(np.float32)
         per_view[vid] = metrics.depth_metrics(pred, gt, abs_thresholds=cfg.abs_thresholds,
                                               rel_thresholds=cfg.rel_thresholds)
         preds.append(pred)
@@ -225,12 +276,15 @@ def _depth_metrics(cfg: EvalConfig, reader: inference.SceneReader, out_dir: path
 
 
 def evaluate_scene(cfg: EvalConfig, predict: inference.Predictor, variables, scene_dir, out_dir, *,
-                   key: jax.Array, progress: bool = True, log=print, fingerprint: str | None = None) -> dict:
+                   key: jax.Array, progress: bool = True, log=print, fingerprint: str | None = None,
+                   made_by: dict | None = None) -> dict:
     """Inference, fusion and metrics of one scene (see the module docstring).
 
     Args:
       fingerprint: :func:`results_fingerprint` of ``(cfg, variables)``, stored in ``report.json``
         with the summary row (computed here when None).
+      made_by: :func:`maps_settings` of ``(cfg, variables)``, recorded per view (computed here
+        when None).
 
     Returns:
       ``{"row": summary row, "report": SceneReport, "cloud": FusedCloud or None,
@@ -240,14 +294,14 @@ def evaluate_scene(cfg: EvalConfig, predict: inference.Predictor, variables, sce
       ValueError: the scene folder or its ``pair.txt`` is unusable.
     """
     out_dir = pathlib.Path(out_dir)
-    reader = inference.SceneReader(scene_dir, num_views=cfg.num_views, height=cfg.height, width=cfg.width,
-                                   cams_dir=cfg.cams_dir, images_dir=cfg.images_dir, num_depth=cfg.num_depth,
-                                   views=cfg.views, depth_line=cfg.depth_line)
+    reader = _reader(cfg, scene_dir)
     draws = torch_rng.OfficialEvalDraws(cfg.draw_seed, cfg.draw_offset) if cfg.draws == "official_eval" else None
+    if made_by is None:
+        made_by = maps_settings(cfg, inference.weights_digest(variables))
     start = time.perf_counter()
     report = inference.infer_scene(predict, variables, reader, num_views=None, height=None, width=None, key=key,
                                    out_dir=out_dir, skip_existing=cfg.skip_existing, progress=progress,
-                                   pictures=cfg.pictures, error_max=cfg.error_max, draws=draws)
+                                   pictures=cfg.pictures, error_max=cfg.error_max, draws=draws, made_by=made_by)
     infer_s = time.perf_counter() - start
     done = report.done
     if report.inferred:
@@ -343,6 +397,20 @@ def _scene_dirs(args) -> list[pathlib.Path]:
     return dirs
 
 
+def _check_some_scene_opens(cfg: EvalConfig, scene_dirs) -> None:
+    """Raise ``ValueError`` naming each scene's problem when none of ``scene_dirs`` opens (not a
+    folder, no readable ``pair.txt``, unknown ``views``); one bad scene among good ones is
+    reported with the run's other failures instead."""
+    errors = []
+    for d in scene_dirs:
+        try:
+            _reader(cfg, d)
+        except ValueError as e:
+            errors.append(str(e))
+    if errors and len(errors) == len(scene_dirs):
+        raise ValueError("no scene to evaluate: " + "; ".join(errors))
+
+
 def _earlier_rows(out: pathlib.Path, fingerprint: str, skip) -> tuple[list[dict], list[str]]:
     """Rows of the scenes evaluated into ``out`` before, read back from ``OUT/<name>/report.json``.
 
@@ -377,21 +445,27 @@ def run(cfg: EvalConfig, variables, scene_dirs, out, *, progress: bool = True, l
     cannot be opened at all is listed in ``errors`` (``(scene_dir, message)``).
 
     Raises:
-      ValueError: two scene folders with the same name (before anything is written or compiled).
+      ValueError: two scene folders with the same name, or (with ``skip_existing``) a scene
+        folder in ``out`` holding views made with other settings, weights or input files: both
+        before anything is written or compiled.
     """
     scene_dirs = [pathlib.Path(d) for d in scene_dirs]
     _check_scene_names(scene_dirs)
     out = pathlib.Path(out)
+    weights = inference.weights_digest(variables)
+    made_by = maps_settings(cfg, weights)
+    if cfg.skip_existing:
+        _check_outputs_current(cfg, scene_dirs, out, made_by)
     out.mkdir(parents=True, exist_ok=True)
     config_lib.save_json(cfg, out / "eval_config.json")
-    fingerprint = results_fingerprint(cfg, variables)
+    fingerprint = results_fingerprint(cfg, variables, weights)
     predict = inference.make_predict_fn(cfg.model)
     key = jax.random.key(cfg.seed)
     rows, results, errors = [], {}, []
     for scene_dir in scene_dirs:
         try:
             result = evaluate_scene(cfg, predict, variables, scene_dir, out / scene_dir.name, key=key,
-                                    progress=progress, log=log, fingerprint=fingerprint)
+                                    progress=progress, log=log, fingerprint=fingerprint, made_by=made_by)
         except ValueError as e:
             errors.append((str(scene_dir), str(e)))
             log(f"{scene_dir.name}: FAILED ({e})")
@@ -430,6 +504,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--height", type=int, default=None)
     p.add_argument("--width", type=int, default=None)
     p.add_argument("--views", default=None, help="comma-separated reference view ids (default: all)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="compute every view again, replacing outputs in --out (default: resume, skipping the views "
+                        "done with the same settings, weights and inputs; outputs made otherwise stop the run)")
+    p.add_argument("--strict", action="store_true",
+                   help="exit with status 3 when any view or scene failed (default: 0 unless nothing was processed)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--compilation-cache", default=None, metavar="DIR",
                    help="the persistent compilation cache, so a second run skips most compiling (default: "
@@ -470,7 +549,10 @@ def main(argv=None) -> int:
                 cli["views"] = tuple(int(v) for v in args.views.split(",") if v.strip())
             except ValueError:
                 raise ValueError(f"--views: expected comma-separated integers, got {args.views!r}") from None
+        if args.overwrite:
+            cli["skip_existing"] = False
         cfg = dataclasses.replace(cfg, **cli)
+        _check_some_scene_opens(cfg, scene_dirs)  # before random init compiles the model
         if args.init == "random":
             variables = inference.init_variables(cfg.model, jax.random.key(cfg.seed))
     except ValueError as e:
@@ -479,6 +561,9 @@ def main(argv=None) -> int:
     start = time.perf_counter()
     try:
         result = run(cfg, variables, scene_dirs, args.out, progress=not args.no_progress)
+    except ValueError as e:  # raised before anything was computed or written (see run)
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         # Every view's files are written atomically, so what is on disk is whole and a rerun skips it.
         done = sum(1 for d in scene_dirs for _ in (pathlib.Path(args.out) / d.name / "depth_est").glob("*.pfm"))
@@ -498,4 +583,7 @@ def main(argv=None) -> int:
     if done == 0:
         print("error: nothing could be processed", file=sys.stderr)
         return 1
+    if args.strict and (failures or result["errors"]):
+        print(f"error: --strict: {len(failures) + len(result['errors'])} problem(s) (listed above)", file=sys.stderr)
+        return 3
     return 0

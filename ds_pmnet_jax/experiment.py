@@ -296,6 +296,12 @@ class TrainConfig:
         this jaxlib does not know is skipped). The default turns off XLA:CPU's YNNPACK fusions,
         whose elementwise-and-reduce kernels are slow on the gradients' small-channel volumes;
         "" keeps XLA's defaults. The computed function does not change.
+      allow_config_change: resume a workdir whose ``config.json`` has other ``model`` or
+        ``data`` settings (data loading's ``num_workers`` and ``prefetch`` aside), e.g. more
+        training scenes; the checkpoint must still restore into the new model. Without it such
+        a resume is an error listing the keys, and ``config.json`` is left as it was. To
+        fine-tune from a workdir's weights with another model or data, start a new workdir with
+        ``train.init_from=OLD_WORKDIR`` instead.
     """
 
     num_steps: int = 0
@@ -305,6 +311,7 @@ class TrainConfig:
     compilation_cache_dir: str = "default"
     init_modules: tuple = ()
     xla_flags: str = "--xla_cpu_experimental_ynn_fusion_type="
+    allow_config_change: bool = False
 
 
 @dataclasses.dataclass(frozen=True)

@@ -35,9 +35,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import pathlib
-import shutil
 import sys
 
 import jax
@@ -106,15 +104,10 @@ def export_model(checkpoint: str, out_dir, *, num_views: int, height: int, width
         "checkpoint": str(checkpoint),
         "jax_version": jax.__version__,
     }
-    partial = out.with_name(f".{out.name}.partial")
-    shutil.rmtree(partial, ignore_errors=True)
-    partial.mkdir(parents=True)
-    (partial / "model.jaxexport").write_bytes(exported.serialize())
-    np.savez(partial / "weights.npz", **{f"w{i:04d}": np.asarray(w) for i, w in enumerate(leaves)})
-    (partial / "signature.json").write_text(json.dumps(signature, indent=1) + "\n")
-    if out.exists():
-        shutil.rmtree(out)
-    os.replace(partial, out)
+    with io.staged_folder(out, replace=True) as staged:
+        (staged / "model.jaxexport").write_bytes(exported.serialize())
+        np.savez(staged / "weights.npz", **{f"w{i:04d}": np.asarray(w) for i, w in enumerate(leaves)})
+        (staged / "signature.json").write_text(json.dumps(signature, indent=1) + "\n")
     return signature
 
 

@@ -11,6 +11,8 @@ test layout (``images/``, ``cams/``, ``pair.txt``, optional ``depth_gt/`` and ``
     cams/{id:08d}_cam.txt         K for the depth map's resolution, E world->camera, depth range
     images/{id:08d}.png           the reference image as fed to the network (uint8 RGB, [H, W, 3])
     masks/{id:08d}.png            the scene's object mask at that resolution, when it has one
+    made_by/{id:08d}.json         with ``made_by`` given: the settings that made the view's maps
+                                  and the SHA-256 of every input file they read (written last)
     pictures/{depth,confidence,uncertainty,flow,error}/{id:08d}.png   colour pictures (viz.py);
                                   error only where depth_gt/ holds a readable map
 
@@ -23,13 +25,18 @@ reported with the file and the message, and the run goes on; a damaged ``depth_g
 reported and only the GT-dependent outputs are left out.
 
 Resumable: a view whose network outputs (PFMs, cam, image) all exist is not run again; missing
-pictures of such a view are rendered from the files on disk, without a forward.
+pictures of such a view are rendered from the files on disk, without a forward. With
+``made_by`` (what evaluate.py passes), a view is done only when its record says it was made with
+the same settings from the same input files: one without a record is computed again, and one
+made otherwise is an error (:func:`outputs_made_otherwise` finds them before anything runs).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
+import json
 import math
 import os
 import pathlib
@@ -42,9 +49,11 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
+from ds_pmnet_jax import config as config_lib
 from ds_pmnet_jax import viz
 from ds_pmnet_jax.data import io, layouts
 from ds_pmnet_jax.models.ds_pmnet import DSPMNet, DSPMNetConfig
+from ds_pmnet_jax.models.inputs import placeholder_inputs
 from ds_pmnet_jax.models.patchmatchnet import PatchmatchNet, PatchmatchNetConfig
 
 __all__ = [
@@ -58,9 +67,11 @@ __all__ = [
     "infer_scene",
     "flow_picture",
     "view_output_paths",
+    "weights_digest",
+    "record_differences",
+    "outputs_made_otherwise",
 ]
 
-_IMAGE_EXTS = (".jpg", ".png", ".jpeg")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -101,7 +112,9 @@ class Predictor:
     model_config: Any
     outputs: tuple[str, ...]
     fn: Callable
-    # Input shapes this predictor has compiled for (to say "compiling..." before a new one).
+    # Input shapes this predictor has compiled for (to say "compiling..." before a new one). It is
+    # the predictor's own record: a second predictor for the same model in one process says
+    # "compiling" for a shape that jit's in-memory cache already holds (evaluate.py makes one).
     shapes_seen: set = dataclasses.field(default_factory=set, compare=False, repr=False)
 
     def __call__(self, variables, images, K, E, depth_range, key) -> dict:
@@ -132,12 +145,8 @@ def make_predict_fn(model_config) -> Predictor:
 
 @functools.partial(jax.jit, static_argnames=("model_config",))
 def _init_model(init_key, draw_key, *, model_config):
-    images = jnp.zeros((1, 2, 16, 16, 3), jnp.float32)
-    K = jnp.broadcast_to(jnp.asarray([[16.0, 0, 8], [0, 16.0, 8], [0, 0, 1]], jnp.float32), (1, 2, 3, 3))
-    E = jnp.broadcast_to(jnp.eye(4, dtype=jnp.float32), (1, 2, 4, 4))
-    depth_range = jnp.asarray([[1.0, 2.0]], jnp.float32)
     model = PatchmatchNet(model_config) if isinstance(model_config, PatchmatchNetConfig) else DSPMNet(model_config)
-    variables = model.init(init_key, images, K, E, depth_range, key=draw_key)
+    variables = model.init(init_key, *placeholder_inputs(1, 2, 16, 16), key=draw_key)
     return {"params": variables["params"], "batch_stats": variables.get("batch_stats", {})}
 
 
@@ -197,7 +206,9 @@ def _guard(file, fn, *args, **kwargs):
     except FileNotFoundError as e:
         raise ViewError(file, f"file missing ({e.strerror})") from e
     except Exception as e:  # readers raise ValueError; cv2/OS errors are caught the same way
-        raise ViewError(file, str(e) if isinstance(e, ValueError) else f"{type(e).__name__}: {e}") from e
+        message = str(e) if isinstance(e, ValueError) else f"{type(e).__name__}: {e}"
+        prefix = f"{os.fspath(file)}: "  # the readers name the file themselves; ViewError names it once
+        raise ViewError(file, message[len(prefix):] if message.startswith(prefix) else message) from e
 
 
 @dataclasses.dataclass(frozen=True)
@@ -234,10 +245,7 @@ class SceneReader:
             raise ValueError(f"{self.scene_dir}: not a folder")
         if num_views < 1:
             raise ValueError(f"num_views must be >= 1, got {num_views}")
-        if (height is None) != (width is None):
-            raise ValueError("give both height and width, or neither")
-        if height is not None and (height % multiple or width % multiple or height < 1 or width < 1):
-            raise ValueError(f"requested size {height} x {width} is not a positive multiple of {multiple}")
+        layouts.check_target_size(height, width, multiple)
         self.name = self.scene_dir.name
         self.num_views, self.height, self.width = int(num_views), height, width
         self.cams_dir, self.images_dir = cams_dir, images_dir
@@ -263,11 +271,10 @@ class SceneReader:
 
     def image_path(self, vid: int) -> pathlib.Path:
         folder = self.scene_dir / self.images_dir
-        for ext in _IMAGE_EXTS:
-            p = folder / f"{vid:08d}{ext}"
-            if p.is_file():
-                return p
-        raise ViewError(folder / f"{vid:08d}.jpg", "image missing (no .jpg, .png or .jpeg)")
+        found = layouts.find_image(folder, f"{vid:08d}")
+        if found is None:
+            raise ViewError(folder / f"{vid:08d}.jpg", "image missing (no .jpg, .png or .jpeg)")
+        return found
 
     def gt_path(self, vid: int) -> pathlib.Path:
         return self.scene_dir / "depth_gt" / f"{vid:08d}.pfm"
@@ -295,28 +302,30 @@ class SceneReader:
         a nearest resize to ``(height, width)``, or TestFolderDataset's centre crop."""
         if self.height is not None:
             return lambda a: layouts.resize_nearest(a, self.height, self.width, half_pixel=self.half_pixel)
-        H, W = image_shape
-        h, w = (H // self.multiple) * self.multiple, (W // self.multiple) * self.multiple
-        if h == 0 or w == 0:
-            raise ViewError(self.image_path(ref_id),
-                            f"a {H} x {W} image cannot be cropped to a multiple of {self.multiple}")
-        top, left = (H - h) // 2, (W - w) // 2
+        try:
+            top, left, h, w = layouts.centre_crop_box(*image_shape, self.multiple)
+        except ValueError as e:
+            raise ViewError(self.image_path(ref_id), str(e)) from None
         return lambda a: np.asarray(a)[top : top + h, left : left + w]
 
-    def _geometry(self, images: list[np.ndarray], K: np.ndarray, ref_id: int):
+    def _geometry(self, images: list[np.ndarray], K: np.ndarray, view_ids: list[int]):
         """Resize or centre-crop every view like TestFolderDataset: ``(images [V, H, W, 3] uint8,
-        K [V, 3, 3])``."""
+        K [V, 3, 3])``; ``view_ids[0]`` is the reference."""
+        ref_id = view_ids[0]
         if self.height is not None:
             stacked, K, _ = layouts.resize_views(images, K, None, self.height, self.width, half_pixel=self.half_pixel)
             return stacked, K
-        sizes = {im.shape[:2] for im in images}
-        if len(sizes) != 1:
-            raise ViewError(self.image_path(ref_id), f"views differ in size {sorted(sizes)}; pass height and width")
+        for vid, im in zip(view_ids[1:], images[1:]):
+            if im.shape[:2] != images[0].shape[:2]:
+                (h, w), (h0, w0) = im.shape[:2], images[0].shape[:2]
+                raise ViewError(self.image_path(vid), f"source view {vid} is {w}x{h}, the reference {ref_id} "
+                                f"{w0}x{h0}; views of different sizes need height and width (a resize)")
         stacked = np.stack(images)
-        H, W = stacked.shape[1:3]
-        h, w = (H // self.multiple) * self.multiple, (W // self.multiple) * self.multiple
-        self._prepare((H, W), ref_id)  # raises for too small an image
-        stacked, K, _ = layouts.crop_views(stacked, K, None, (H - h) // 2, (W - w) // 2, h, w)
+        try:
+            top, left, h, w = layouts.centre_crop_box(*stacked.shape[1:3], self.multiple)
+        except ValueError as e:
+            raise ViewError(self.image_path(ref_id), str(e)) from None
+        stacked, K, _ = layouts.crop_views(stacked, K, None, top, left, h, w)
         return stacked, K
 
     def _image_shape(self, ref_id: int, image_shape) -> tuple[int, int]:
@@ -337,8 +346,7 @@ class SceneReader:
         depth = _guard(path, io.read_pfm, path)
         if depth.shape != image_shape:
             raise ViewError(path, f"GT depth is {depth.shape}, the image is {image_shape} (one channel expected)")
-        depth = self._prepare(image_shape, ref_id)(depth)
-        return np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
+        return layouts.clean_depth(self._prepare(image_shape, ref_id)(depth))
 
     def object_mask(self, ref_id: int, image_shape: tuple[int, int] | None = None) -> np.ndarray | None:
         """The reference's ``masks/`` object mask (``> 127`` is object) at the network's size,
@@ -347,7 +355,7 @@ class SceneReader:
         if not path.is_file():
             return None
         image_shape = self._image_shape(ref_id, image_shape)
-        mask = _guard(path, io.read_image, path)[:, :, 0] > 127
+        mask = _guard(path, layouts.read_mask_png, path)
         if mask.shape != image_shape:
             raise ViewError(path, f"mask is {mask.shape}, the image is {image_shape}")
         return np.asarray(self._prepare(image_shape, ref_id)(mask), bool)
@@ -387,7 +395,7 @@ class SceneReader:
         views = [ref] + [self._view(v) for v in view_ids[1:]]
         K = np.stack([v.K for v in views]).astype(np.float64)
         E = np.stack([v.E for v in views]).astype(np.float64)
-        stacked, K = self._geometry([v.image for v in views], K, ref_id)
+        stacked, K = self._geometry([v.image for v in views], K, view_ids)
         H, W = stacked.shape[1:3]
         dmin, dmax = ref.depth_range
         object_mask = self.object_mask(ref_id, ref.image.shape[:2])
@@ -398,7 +406,7 @@ class SceneReader:
             gt_error = e
         if depth_gt is None:
             depth_gt = np.zeros((H, W), np.float32)
-        mask = (depth_gt > 0) & (depth_gt >= np.float32(dmin)) & (depth_gt <= np.float32(dmax))
+        mask = layouts.depth_in_range(depth_gt, dmin, dmax)
         return {
             "images": stacked.astype(np.float32) / np.float32(255.0),
             "image_uint8": stacked[0],
@@ -447,7 +455,7 @@ def flow_picture(flow: np.ndarray, columns: int | None = None) -> np.ndarray:
 
 def view_output_paths(out_dir, view_id: int) -> dict[str, pathlib.Path]:
     """Where :func:`infer_scene` writes each output of ``view_id`` (keys: ``depth``,
-    ``confidence``, ``uncertainty``, ``cam``, ``image``, ``mask``, ``picture_<name>``)."""
+    ``confidence``, ``uncertainty``, ``cam``, ``image``, ``mask``, ``record``, ``picture_<name>``)."""
     out = pathlib.Path(out_dir)
     name = f"{view_id:08d}"
     paths = {
@@ -457,20 +465,83 @@ def view_output_paths(out_dir, view_id: int) -> dict[str, pathlib.Path]:
         "cam": out / "cams" / f"{name}_cam.txt",
         "image": out / "images" / f"{name}.png",
         "mask": out / "masks" / f"{name}.png",
+        "record": out / "made_by" / f"{name}.json",
     }
     for picture in ("depth", "confidence", "uncertainty", "flow", "error"):
         paths[f"picture_{picture}"] = out / "pictures" / picture / f"{name}.png"
     return paths
 
 
-def _atomic(path: pathlib.Path, write: Callable[[pathlib.Path], None]) -> None:
-    """Write through a temporary file in the same folder, then rename: a file that exists is
-    complete, which is what resuming relies on. The temporary keeps the extension (OpenCV
-    picks the format from it)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.partial{path.suffix}")
-    write(tmp)
-    os.replace(tmp, path)
+def weights_digest(variables) -> str:
+    """SHA-256 (hex) of a variables tree: every leaf's tree path, dtype, shape and bytes."""
+    digest = hashlib.sha256()
+    for path, leaf in jax.tree_util.tree_flatten_with_path(variables)[0]:
+        a = np.ascontiguousarray(np.asarray(leaf))
+        digest.update(f"{jax.tree_util.keystr(path)}|{a.dtype.str}|{a.shape}".encode())
+        digest.update(a.tobytes())
+    return digest.hexdigest()
+
+
+def _file_digest(path: pathlib.Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _record(reader: SceneReader, sample: dict, made_by: dict) -> dict:
+    """What :func:`record_differences` checks a rerun against: the settings, the pair.txt sources
+    listed for the view, the views read, and the SHA-256 of each file read (relative to the scene)."""
+    files = []
+    for vid in (int(v) for v in sample["view_ids"]):
+        files += [reader.scene_dir / reader.cams_dir / f"{vid:08d}_cam.txt", reader.image_path(vid)]
+    ref = int(sample["ref_id"])
+    if reader.mask_path(ref).is_file():
+        files.append(reader.mask_path(ref))
+    return {"settings": json.loads(json.dumps(made_by)), "listed_sources": reader.sources.get(ref, []),
+            "view_ids": [int(v) for v in sample["view_ids"]],
+            "inputs": {f.relative_to(reader.scene_dir).as_posix(): _file_digest(f) for f in dict.fromkeys(files)}}
+
+
+def record_differences(reader: SceneReader, out_dir, view_id: int, made_by: dict) -> list[str] | None:
+    """How the outputs of ``view_id`` in ``out_dir`` differ from what ``made_by`` would make of
+    the scene's inputs now.
+
+    Returns:
+      None when the view has no record (outputs of an interrupted write or an older version);
+      ``[]`` when the record matches; else one line per difference, naming the setting (dotted,
+      e.g. ``model.propagation``) with its value then and now, or the input file that changed.
+    """
+    path = view_output_paths(out_dir, view_id)["record"]
+    if not path.is_file():
+        return None
+    try:
+        record = json.loads(path.read_text())
+        then, inputs = config_lib.flatten(record["settings"]), dict(record["inputs"])
+        listed = record["listed_sources"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        return [f"{path}: an unreadable record ({type(e).__name__}: {e})"]
+    now = config_lib.flatten(json.loads(json.dumps(made_by)))
+    diffs = [f"{k}: {then.get(k, '(absent)')!r} then, {now.get(k, '(absent)')!r} now"
+             for k in sorted(set(then) | set(now)) if then.get(k) != now.get(k)]
+    if listed != reader.sources.get(view_id, []):
+        diffs.append(f"pair.txt: sources {listed} then, {reader.sources.get(view_id, [])} now")
+    for rel, digest in inputs.items():
+        file = reader.scene_dir / rel
+        if not file.is_file():
+            diffs.append(f"{rel}: read then, gone now")
+        elif _file_digest(file) != digest:
+            diffs.append(f"{rel}: changed since")
+    return diffs
+
+
+def outputs_made_otherwise(reader: SceneReader, out_dir, made_by: dict) -> dict[str, list[int]]:
+    """The done views of ``out_dir`` that ``made_by`` would not make again as they are, without
+    running anything: ``{difference: [view ids]}`` (see :func:`record_differences`)."""
+    found: dict[str, list[int]] = {}
+    for vid in reader.view_ids:
+        if not view_output_paths(out_dir, vid)["depth"].is_file():
+            continue
+        for line in record_differences(reader, out_dir, vid, made_by) or []:
+            found.setdefault(line, []).append(vid)
+    return found
 
 
 def _network_files(paths: dict, outputs: tuple[str, ...], has_mask: bool) -> list[pathlib.Path]:
@@ -572,7 +643,7 @@ def _write_pictures(paths: dict, maps: dict, depth_range, sample: dict | None, e
         if only_missing and path.is_file():
             continue
         rgb = make()
-        _atomic(path, lambda p, rgb=rgb: viz.save_png(p, rgb))
+        io.write_atomically(path, lambda p, rgb=rgb: viz.save_png(p, rgb))
         written.append(name)
     return written
 
@@ -589,23 +660,24 @@ def _write_view(paths: dict, sample: dict, maps: dict, out_shape) -> None:
     if image.shape[:2] != (h, w):
         image = layouts.resize_views([image], K[None], None, h, w)[0][0]
     dmin, dmax = sample["ref_depth_range64"]
-    _atomic(paths["cam"], lambda p: io.write_cam(p, E, K, dmin, dmax))
-    _atomic(paths["image"], lambda p: io.write_image(p, image))
+    io.write_atomically(paths["cam"], lambda p: io.write_cam(p, E, K, dmin, dmax))
+    io.write_atomically(paths["image"], lambda p: io.write_image(p, image))
     if sample["object_mask"] is not None:
         m = sample["object_mask"]
         if m.shape != (h, w):
             m = layouts.resize_nearest(m, h, w)
-        _atomic(paths["mask"], lambda p: io.write_image(p, np.where(m, 255, 0).astype(np.uint8)))
+        io.write_atomically(paths["mask"], lambda p: io.write_image(p, np.where(m, 255, 0).astype(np.uint8)))
     for name in ("uncertainty", "confidence", "depth"):  # depth last: the key file
         if name in maps:
-            _atomic(paths[name], lambda p, a=maps[name]: io.write_pfm(p, a))
+            io.write_atomically(paths[name], lambda p, a=maps[name]: io.write_pfm(p, a))
 
 
 def infer_scene(predict: Predictor, variables, dataset_or_scene_dir, *, num_views: int | None, height: int | None,
                 width: int | None, key: jax.Array, out_dir, skip_existing: bool = True, progress: bool = True,
                 pictures: bool = True, error_max: float | None = None,
                 log: Callable[[str], None] | None = None,
-                draws: Callable[[int, int, int], np.ndarray] | None = None) -> SceneReport:
+                draws: Callable[[int, int, int], np.ndarray] | None = None,
+                made_by: dict | None = None) -> SceneReport:
     """Run ``predict`` on every reference view of one scene and write the outputs (module doc).
 
     Args:
@@ -626,9 +698,15 @@ def infer_scene(predict: Predictor, variables, dataset_or_scene_dir, *, num_view
       draws: PatchmatchNet only: ``draws(position, H, W)`` gives the view's initial uniform draw
         in place of the key, ``position`` being the view's index in ``pair.txt`` order (e.g.
         :class:`ds_pmnet_jax.torch_rng.OfficialEvalDraws`, the official run's torch stream).
+      made_by: a JSON dict of everything besides the inputs that shapes the maps (settings,
+        weights digest); each view then gets a record (module doc), and resuming checks it.
 
     Returns:
-      :class:`SceneReport`. A scene whose ``pair.txt`` is unreadable raises ``ValueError``.
+      :class:`SceneReport`.
+
+    Raises:
+      ValueError: an unreadable ``pair.txt``; with ``made_by`` and ``skip_existing``, a view
+        whose outputs were made with other settings or from other inputs.
     """
     reader = _reader_from(dataset_or_scene_dir, num_views, height, width)
     out_dir = pathlib.Path(out_dir)
@@ -642,21 +720,33 @@ def infer_scene(predict: Predictor, variables, dataset_or_scene_dir, *, num_view
         paths = view_output_paths(out_dir, vid)
         has_mask = reader.mask_path(vid).is_file()
         files = _network_files(paths, predict.outputs, has_mask)
-        damaged = [why for f in files if f.suffix == ".pfm" and f.is_file() and (why := io.pfm_problem(f))]
-        for why in damaged:  # another program's or a disk's damage: recompute, never keep it
-            log(f"{reader.name} view {vid}: a damaged output, computed again: {why}")
-        if skip_existing and not damaged and all(p.is_file() for p in files):
-            report.skipped.append(vid)
-            if pictures:
-                _render_missing_pictures(reader, vid, paths, predict.outputs, report, error_max)
-            continue
+        if skip_existing and all(p.is_file() for p in files):
+            differences = None if made_by is None else record_differences(reader, out_dir, vid, made_by)
+            if differences:
+                raise ValueError(f"{out_dir}: view {vid} was made otherwise ({'; '.join(differences)}); "
+                                 "recompute it (skip_existing=False) or write into another folder")
+            redo = [f"a damaged output, computed again: {why}"
+                    for f in files if f.suffix == ".pfm" and (why := io.pfm_problem(f))]
+            if made_by is not None and differences is None:  # stopped before its record, or an older version
+                redo.append(f"no record of what made its outputs ({paths['record']}), computed again")
+            for why in redo:  # another program's or a disk's damage: recompute, never keep it
+                log(f"{reader.name} view {vid}: {why}")
+            if not redo:
+                report.skipped.append(vid)
+                if pictures:
+                    _render_missing_pictures(reader, vid, paths, predict.outputs, report, error_max)
+                continue
         start = time.perf_counter()
+        noted = len(report.notes)
         try:
             sample = reader.load(vid, report.notes)
         except ViewError as e:
             report.failures.append(ViewFailure(vid, "load", e.file, e.message))
             log(f"{reader.name} view {vid}: FAILED to load ({e.file}: {e.message})")
             continue
+        finally:
+            for note in report.notes[noted:]:  # a substituted source: said now, not only in report.json
+                log(f"{reader.name} {note}")
         if sample["gt_error"] is not None:
             e = sample["gt_error"]
             report.failures.append(ViewFailure(vid, "ground truth", e.file, e.message))
@@ -678,6 +768,9 @@ def infer_scene(predict: Predictor, variables, dataset_or_scene_dir, *, num_view
             continue
         try:
             _write_view(paths, sample, maps, maps["depth"].shape)
+            if made_by is not None:  # last: the record is what makes the view done
+                record = _record(reader, sample, made_by)
+                io.write_atomically(paths["record"], lambda p: p.write_text(json.dumps(record, indent=1) + "\n"))
             if pictures:
                 _write_pictures(paths, maps, sample["depth_range"], sample, error_max, only_missing=False)
         except Exception as e:
@@ -717,7 +810,7 @@ def _render_missing_pictures(reader: SceneReader, vid: int, paths: dict, outputs
         except ViewError:
             depth_gt = None
         if depth_gt is not None and depth_gt.shape == maps["depth"].shape:
-            mask = (depth_gt > 0) & (depth_gt >= np.float32(cam.depth_min)) & (depth_gt <= np.float32(cam.depth_max))
+            mask = layouts.depth_in_range(depth_gt, cam.depth_min, cam.depth_max)
             gt = {"depth_gt": depth_gt, "mask": mask, "gt_error": None}
     if _write_pictures(paths, maps, (cam.depth_min, cam.depth_max), gt, error_max, only_missing=True):
         report.pictures_rendered.append(vid)

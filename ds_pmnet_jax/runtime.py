@@ -14,6 +14,25 @@ import jax._src.xla_bridge
 DEFAULT_CACHE_DIR = pathlib.Path.home() / ".cache" / "ds_pmnet_jax" / "jax_compilation_cache"
 
 
+def cpu_description(cpuinfo: str | os.PathLike = "/proc/cpuinfo") -> str:
+    """``"AMD EPYC 7B13 (avx2, fma), 2 cores"``: the CPU model, its wide vector extensions and
+    the core count, for the header of every benchmark table (speed depends on all three)."""
+    name, flags = "unknown CPU", set()
+    try:
+        for line in pathlib.Path(cpuinfo).read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name" and name == "unknown CPU":
+                name = value.strip()
+            elif key.strip() == "flags" and not flags:
+                flags = set(value.split())
+    except OSError:  # not Linux
+        import platform
+
+        name = platform.processor() or name
+    wide = [f for f in ("avx512f", "avx512_bf16", "avx512_vnni", "amx_bf16", "avx2", "fma") if f in flags]
+    return f"{name} ({', '.join(wide) or 'no AVX'}), {os.cpu_count()} cores"
+
+
 def enable_compilation_cache(cache_dir: str | os.PathLike | None = None) -> pathlib.Path | None:
     """Turn on JAX's persistent compilation cache, so a second run skips most compilation.
 

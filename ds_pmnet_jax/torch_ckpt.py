@@ -558,6 +558,8 @@ def load_torch_file(path: str | os.PathLike) -> Any:
             references a global outside the whitelist.
     """
     path = os.fspath(path)
+    if os.path.isdir(path):
+        raise ValueError(f"{path}: a folder, not a checkpoint file (give the .ckpt / .pth file itself)")
     if not os.path.isfile(path):
         raise ValueError(f"{path}: no such file")
     try:

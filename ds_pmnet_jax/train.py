@@ -242,20 +242,32 @@ def _pool_depth_metrics(parts: list[dict], abs_thresholds, rel_thresholds) -> di
     return out
 
 
-def _validate(state, eval_step, batches: training.ProcessBatches, mesh, cfg: ExperimentConfig) -> dict:
+def _batches(dataset, batch_size: int, cfg: ExperimentConfig, *, shuffle: bool, seed: int = 0, pad: bool = False,
+             start_step: int = 0, num_epochs: int | None = None) -> pipeline.BatchIterator:
+    """This process's rows of each global batch of ``dataset``, as the model takes them."""
+    return pipeline.batch_iterator(
+        dataset, batch_size=batch_size, seed=seed, shuffle=shuffle, drop_last=not pad, pad=pad, start_step=start_step,
+        num_epochs=num_epochs, prefetch=cfg.data.prefetch, num_workers=cfg.data.num_workers,
+        transform=lambda s: prepare_sample(s, cfg.data.use_object_mask),
+        process_index=jax.process_index(), process_count=jax.process_count())
+
+
+def _validate(state, eval_step, val_ds, batch_size: int, mesh, cfg: ExperimentConfig) -> dict:
     """The validation metrics ``{"val/mae", "val/rmse", "val/absrel", "val/abs<T", "val/rel<R",
-    "val/num_valid", "val/loss", "val/depth", "val/nll"}`` over every batch of ``batches``."""
+    "val/num_valid", "val/loss", "val/depth", "val/nll"}`` over ``val_ds`` (one padded epoch of
+    ``batch_size``; the padding rows have weight 0 and are left out)."""
     per_batch, losses = [], []
     keys = training.BATCH_KEYS + ("weight",)
-    for k in range(len(batches)):
-        gb = training.global_batch(batches[k], mesh, keys)
-        outputs, parts = eval_step(state, gb)
-        pred, gt, mask, weight = training.gather((outputs["depth"], gb["depth_gt"], gb["mask"], gb["weight"]))
-        real = weight > 0
-        per_batch.append(metrics_lib.depth_metrics(pred[real], gt[real], mask[real],
-                                                   abs_thresholds=cfg.val.abs_thresholds,
-                                                   rel_thresholds=cfg.val.rel_thresholds))
-        losses.append(jax.device_get(parts))
+    with _batches(val_ds, batch_size, cfg, shuffle=False, pad=True, num_epochs=1) as batches:
+        for local in batches:
+            gb = training.global_batch(local, mesh, keys)
+            outputs, parts = eval_step(state, gb)
+            pred, gt, mask, weight = training.gather((outputs["depth"], gb["depth_gt"], gb["mask"], gb["weight"]))
+            real = weight > 0
+            per_batch.append(metrics_lib.depth_metrics(pred[real], gt[real], mask[real],
+                                                       abs_thresholds=cfg.val.abs_thresholds,
+                                                       rel_thresholds=cfg.val.rel_thresholds))
+            losses.append(jax.device_get(parts))
     pooled = _pool_depth_metrics(per_batch, cfg.val.abs_thresholds, cfg.val.rel_thresholds)
     out = {f"val/{k}": float(v) for k, v in pooled.items()}
     for name in ("loss", "depth", "nll"):
@@ -264,10 +276,11 @@ def _validate(state, eval_step, batches: training.ProcessBatches, mesh, cfg: Exp
     return out
 
 
-def _pictures(state, eval_step, batches: training.ProcessBatches, mesh, cfg, folder, step: int) -> None:
-    index = min(cfg.val.picture_index, batches.n - 1)
-    k, row = divmod(index, batches.batch_size)
-    gb = training.global_batch(batches[k], mesh, training.BATCH_KEYS + ("weight",))
+def _pictures(state, eval_step, val_ds, batch_size: int, mesh, cfg, folder, step: int) -> None:
+    """Pictures of validation sample ``val.picture_index`` (the last one when there are fewer)."""
+    k, row = divmod(min(cfg.val.picture_index, len(val_ds) - 1), batch_size)
+    with _batches(val_ds, batch_size, cfg, shuffle=False, pad=True, start_step=k, num_epochs=1) as batches:
+        gb = training.global_batch(next(batches), mesh, training.BATCH_KEYS + ("weight",))
     outputs, _ = eval_step(state, gb)
     outputs, sample = training.gather((outputs, gb))
     if jax.process_index() == 0:
@@ -392,6 +405,41 @@ def _mean_records(pending: list[dict]) -> dict:
     return out
 
 
+# DataConfig fields that change how fast data loads, not what the model sees.
+_LOADING_FIELDS = ("num_workers", "prefetch")
+
+
+def _check_resumed_config(config: ExperimentConfig, workdir: pathlib.Path) -> None:
+    """Raise ``ValueError`` when ``workdir`` holds checkpoints made under a ``config.json`` whose
+    ``model`` or ``data`` sections differ from ``config`` (unless ``train.allow_config_change``):
+    resuming would train other data into the old weights, or restore them into another model,
+    while ``config.json`` claimed the new settings. Lists the differing keys."""
+    path = workdir / "config.json"
+    if not path.is_file() or not any(p.name.isdigit() for p in (workdir / "checkpoints").glob("*")):
+        return  # a new run, or one that never saved a step: nothing depends on the old file
+    try:
+        before = config_lib.to_dict(config_lib.load_json(path))
+    except (OSError, ValueError, TypeError, KeyError) as e:
+        raise ValueError(f"{path}: cannot read the config the checkpoints were made with ({e})") from e
+    now = config_lib.to_dict(config)
+    diffs = []
+    for section in ("model", "data"):
+        then_flat = config_lib.flatten(before.get(section), section)
+        now_flat = config_lib.flatten(now[section], section)
+        diffs += [f"{k}: {then_flat.get(k, '(absent)')!r} -> {now_flat.get(k, '(absent)')!r}"
+                  for k in sorted(set(then_flat) | set(now_flat))
+                  if then_flat.get(k) != now_flat.get(k) and k.split(".")[1] not in _LOADING_FIELDS]
+    if not diffs:
+        return
+    if config.train.allow_config_change:
+        print(f"{path}: resuming with changed settings (train.allow_config_change): {'; '.join(diffs)}",
+              file=sys.stderr)
+        return
+    raise ValueError(f"{workdir} holds checkpoints trained with other settings ({'; '.join(diffs)}); config.json "
+                     "is left as it was. Resume with the workdir's settings, start a new workdir (with "
+                     f"train.init_from={workdir} to start from its weights), or pass train.allow_config_change=True")
+
+
 def train_and_evaluate(config: ExperimentConfig, workdir) -> dict:
     """Train (or resume) ``config`` in ``workdir``; see the module docstring for what it writes.
 
@@ -408,8 +456,7 @@ def train_and_evaluate(config: ExperimentConfig, workdir) -> dict:
     cache = config.train.compilation_cache_dir
     runtime.enable_compilation_cache(None if cache == "default" else cache)
     is_main = jax.process_index() == 0
-    if is_main:
-        config_lib.save_json(config, workdir / "config.json")
+    _check_resumed_config(config, workdir)
     train_ds, val_ds = build_datasets(config, workdir)
     if val_ds is not None and config.val.num_samples:
         val_ds = _First(val_ds, config.val.num_samples)
@@ -449,24 +496,20 @@ def train_and_evaluate(config: ExperimentConfig, workdir) -> dict:
         log.write({"event": "start", "step": 0, "steps_per_epoch": steps_per_epoch, "total_steps": total,
                    "devices": jax.device_count(), "processes": jax.process_count()})
 
+    if is_main:  # only now: the run goes on with this config (checked, restored or initialised)
+        config_lib.save_json(config, workdir / "config.json")
     train_step = training.make_train_step(model, tx, config.loss, step_key, mesh, schedule=schedule, donate=False)
-    val_batches = eval_step = None
+    eval_step = None
+    val_bs = config.val.batch_size or batch_size
     if val_ds is not None and (config.val.every_steps or config.val.picture_every_steps):
-        val_bs = config.val.batch_size or batch_size
         training.check_batch_size(val_bs, mesh)
-        transform = lambda s: prepare_sample(s, config.data.use_object_mask)  # noqa: E731
-        val_batches = training.ProcessBatches(val_ds, val_bs, shuffle=False, pad=True, transform=transform,
-                                              num_workers=config.data.num_workers)
         eval_step = training.make_eval_step(model, config.loss, eval_key, mesh)
 
     first_val = None
-    if val_batches is not None and config.val.every_steps and config.val.at_start and resumed_from is None:
-        first_val = _validate(state, eval_step, val_batches, mesh, config)
+    if eval_step is not None and config.val.every_steps and config.val.at_start and resumed_from is None:
+        first_val = _validate(state, eval_step, val_ds, val_bs, mesh, config)
         log.write(dict(first_val, step=0, time=time.time()))
 
-    batches = training.ProcessBatches(train_ds, batch_size, max(total, 1), seed=config.seed, shuffle=True,
-                                      transform=lambda s: prepare_sample(s, config.data.use_object_mask),
-                                      num_workers=config.data.num_workers)
     step = int(jax.device_get(state.step))
     bar = tqdm(total=total, initial=step, desc="train", unit="step", dynamic_ncols=True,
                disable=not (is_main and config.train.progress))
@@ -483,15 +526,14 @@ def train_and_evaluate(config: ExperimentConfig, workdir) -> dict:
     def checkpoint(metrics=None):
         return training.save_checkpoint(manager, state, data_step, metrics=metrics)
 
-    iterator = pipeline.batch_iterator(batches, batch_size=1, seed=0, shuffle=False, start_step=data_step,
-                                       prefetch=config.data.prefetch) if step < total else None
+    iterator = _batches(train_ds, batch_size, config, shuffle=True, seed=config.seed,
+                        start_step=data_step) if step < total else None
     if is_main and step < total:
         tqdm.write("train: compiling the training step (the first step includes it)...", file=sys.stderr)
     try:
         while step < total:
-            local = {k: v[0] for k, v in next(iterator).items()}
             t0 = time.perf_counter()
-            state, m = train_step(state, training.global_batch(local, mesh))
+            state, m = train_step(state, training.global_batch(next(iterator), mesh))
             step += 1
             data_step += 1
             meter.count()
@@ -516,15 +558,15 @@ def train_and_evaluate(config: ExperimentConfig, workdir) -> dict:
                 bar.set_postfix(loss=f"{record['train/loss']:.4g}",
                                 samples_s=f"{record.get('samples_per_s', float('nan')):.3g}")
             validated = False
-            if val_batches is not None and (due(config.val.every_steps) or (step == total and config.val.every_steps)):
-                last_val = _validate(state, eval_step, val_batches, mesh, config)
+            if eval_step is not None and (due(config.val.every_steps) or (step == total and config.val.every_steps)):
+                last_val = _validate(state, eval_step, val_ds, val_bs, mesh, config)
                 log.write(dict(last_val, step=step, time=time.time()))
                 checkpoint({k: v for k, v in last_val.items() if math.isfinite(v)})
                 validated = True
                 meter.restart()  # keep validation out of the throughput
-            if val_batches is not None and (due(config.val.picture_every_steps)
-                                            or (step == total and config.val.picture_every_steps)):
-                _pictures(state, eval_step, val_batches, mesh, config, workdir / "pictures", step)
+            if eval_step is not None and (due(config.val.picture_every_steps)
+                                          or (step == total and config.val.picture_every_steps)):
+                _pictures(state, eval_step, val_ds, val_bs, mesh, config, workdir / "pictures", step)
                 meter.restart()
             if not validated and (due(config.checkpoint.every_steps) or step == total):
                 checkpoint()

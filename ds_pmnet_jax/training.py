@@ -9,8 +9,9 @@ the whole global batch, exactly as on one device (XLA inserts the all-reduces).
 
 Several hosts: call :func:`initialize_distributed` first thing (it wraps
 ``jax.distributed.initialize`` and does nothing for one process). Each process then loads only
-its slice of every global batch (:class:`ProcessBatches`) and :func:`global_batch` assembles the
-global arrays with ``jax.make_array_from_process_local_data``. Every process must see the
+its rows of every global batch (``data.pipeline.batch_iterator(..., process_index,
+process_count)``) and :func:`global_batch` assembles the global arrays with
+``jax.make_array_from_process_local_data``. Every process must see the
 workdir (a shared filesystem): Orbax writes one checkpoint from all of them, and process 0
 generates synthetic data there. A loopback run of two processes with one CPU device each, on
 one machine (what ``scripts/two_process_loopback.sh`` does)::
@@ -35,7 +36,6 @@ skipped, ``data_step`` = global batches consumed (the data iterator's position).
 
 from __future__ import annotations
 
-import concurrent.futures
 import math
 import os
 import pathlib
@@ -53,9 +53,9 @@ from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from ds_pmnet_jax.data import pipeline
 from ds_pmnet_jax.losses import ds_pmnet_loss, patchmatchnet_loss
 from ds_pmnet_jax.models.ds_pmnet import DSPMNetConfig
+from ds_pmnet_jax.models.inputs import placeholder_inputs
 
 __all__ = [
     "BATCH_KEYS",
@@ -75,7 +75,6 @@ __all__ = [
     "abstract_train_state",
     "make_train_step",
     "make_eval_step",
-    "ProcessBatches",
     "global_batch",
     "gather",
     "make_checkpoint_manager",
@@ -232,21 +231,12 @@ class TrainState:
     skipped: jax.Array
 
 
-def _dummy_inputs(batch: int, views: int, height: int, width: int):
-    """Inputs of the right shapes for ``model.init`` (only the shapes matter)."""
-    f = float(max(height, width))
-    K = jnp.array([[f, 0.0, (width - 1) / 2], [0.0, f, (height - 1) / 2], [0.0, 0.0, 1.0]], jnp.float32)
-    return (jnp.zeros((batch, views, height, width, 3), jnp.float32), jnp.broadcast_to(K, (batch, views, 3, 3)),
-            jnp.broadcast_to(jnp.eye(4, dtype=jnp.float32), (batch, views, 4, 4)),
-            jnp.broadcast_to(jnp.array([1.0, 2.0], jnp.float32), (batch, 2)))
-
-
 def model_init_fn(model, tx, num_views: int, height: int, width: int) -> Callable[[jax.Array], TrainState]:
     """``key -> TrainState`` at step 0 (pure; jit it, or ``jax.eval_shape`` it)."""
 
     def init(key):
         params_key, init_key = jax.random.split(key)
-        variables = model.init({"params": params_key}, *_dummy_inputs(1, num_views, height, width),
+        variables = model.init({"params": params_key}, *placeholder_inputs(1, num_views, height, width),
                                key=init_key, train=False)
         params = variables["params"]
         return TrainState(step=jnp.zeros((), jnp.int32), params=params, batch_stats=variables.get("batch_stats", {}),
@@ -370,81 +360,6 @@ def make_eval_step(model, loss_cfg, key: jax.Array, mesh: Mesh):
 # ---------------------------------------------------------------------------------------------
 
 
-class ProcessBatches:
-    """This process's slice of every global batch, as a sequence (index = global step).
-
-    Global batch ``k`` is batch ``k % per_epoch`` of epoch ``k // per_epoch`` in the order of
-    :func:`ds_pmnet_jax.data.pipeline.epoch_permutation` (``per_epoch = n // B``, the rest of an
-    epoch dropped), or, with ``pad``, the samples in index order cut into ``ceil(n / B)``
-    batches, the last one padded by repeating its final sample. Process ``p`` of ``P`` loads
-    rows ``p B/P .. (p+1) B/P - 1``. Item ``k`` is a collated dict ``[B/P, ...]`` plus ``weight
-    [B/P]`` float32 (0 for padding). Wrap it in ``pipeline.batch_iterator(..., batch_size=1,
-    shuffle=False, start_step=k)`` for prefetching and resuming.
-
-    Args:
-      dataset: samples (``__len__``, ``__getitem__``). global_batch_size: B.
-      num_batches: the length (default: one epoch). seed: the shuffling seed.
-      shuffle: permute each epoch (else index order). pad: keep the incomplete last batch.
-      transform: ``sample -> sample`` applied after loading (e.g. selecting the model arrays).
-      num_workers: threads loading the samples of one batch.
-      process_index, process_count: default ``jax.process_index()``, ``jax.process_count()``.
-    """
-
-    def __init__(self, dataset, global_batch_size: int, num_batches: int | None = None, *, seed: int = 0,
-                 shuffle: bool = True, pad: bool = False, transform: Callable | None = None, num_workers: int = 1,
-                 process_index: int | None = None, process_count: int | None = None):
-        self.dataset = dataset
-        self.n = len(dataset)
-        self.batch_size = int(global_batch_size)
-        self.process_index = jax.process_index() if process_index is None else int(process_index)
-        self.process_count = jax.process_count() if process_count is None else int(process_count)
-        if self.batch_size % self.process_count:
-            raise ValueError(f"the global batch size {self.batch_size} must be a multiple of the process count "
-                             f"{self.process_count}")
-        self.local_size = self.batch_size // self.process_count
-        self.seed, self.shuffle, self.pad = int(seed), bool(shuffle), bool(pad)
-        self.per_epoch = math.ceil(self.n / self.batch_size) if pad else self.n // self.batch_size
-        if self.per_epoch == 0:
-            raise ValueError(f"a data set of {self.n} samples gives no batch of {self.batch_size}")
-        self.num_batches = self.per_epoch if num_batches is None else int(num_batches)
-        self.transform = transform
-        self.num_workers = int(num_workers)
-
-    def __len__(self) -> int:
-        return self.num_batches
-
-    def global_indices(self, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """``(indices [B], weight [B])`` of global batch ``k``."""
-        epoch, b = divmod(int(k), self.per_epoch)
-        order = pipeline.epoch_permutation(self.n, self.seed, epoch, self.shuffle)
-        idx = order[b * self.batch_size:(b + 1) * self.batch_size]
-        weight = np.ones(self.batch_size, np.float32)
-        if len(idx) < self.batch_size:  # only with pad
-            weight[len(idx):] = 0.0
-            idx = np.concatenate([idx, np.full(self.batch_size - len(idx), idx[-1], idx.dtype)])
-        return idx, weight
-
-    def __getitem__(self, k: int) -> dict:
-        if not 0 <= k < self.num_batches:
-            raise IndexError(f"batch {k} out of range for {self.num_batches} batches")
-        idx, weight = self.global_indices(k)
-        lo = self.process_index * self.local_size
-        idx, weight = idx[lo:lo + self.local_size], weight[lo:lo + self.local_size]
-
-        def load(i):
-            sample = self.dataset[int(i)]
-            return sample if self.transform is None else self.transform(sample)
-
-        if self.num_workers > 1 and len(idx) > 1:
-            with concurrent.futures.ThreadPoolExecutor(min(self.num_workers, len(idx))) as pool:
-                samples = list(pool.map(load, idx))
-        else:
-            samples = [load(i) for i in idx]
-        batch = pipeline.collate(samples)
-        batch["weight"] = weight
-        return batch
-
-
 def global_batch(local: dict, mesh: Mesh, keys=BATCH_KEYS) -> dict:
     """Global ``[B, ...]`` arrays sharded along ``"data"`` from this process's ``[B/P, ...]`` slice."""
     sharding = batch_sharding(mesh)
@@ -532,7 +447,8 @@ def restore_latest_intact(manager: ocp.CheckpointManager, target, *,
     """Restore the newest step that restores, moving damaged newer ones aside.
 
     A step that fails to restore (files cut short or lost by a disk, another program or a copy)
-    is renamed into ``directory/damaged/<step>`` (process 0), never deleted, and the next older
+    is renamed into ``directory/damaged/<step>`` (``<step>-2``, ... when an earlier damaged copy
+    of the same step is there; process 0), never deleted, and the next older
     step is tried; each is reported through ``log``. A later save of the same step number then
     finds the name free.
 
@@ -551,11 +467,9 @@ def restore_latest_intact(manager: ocp.CheckpointManager, target, *,
         except Exception as e:  # noqa: BLE001 - Orbax and TensorStore raise many kinds here
             reason = f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"
             errors.append(f"step {step}: {reason}")
-            damaged = pathlib.Path(manager.directory) / DAMAGED / str(step)
+            damaged = _free_name(pathlib.Path(manager.directory) / DAMAGED / str(step))
             if jax.process_index() == 0:
                 damaged.parent.mkdir(parents=True, exist_ok=True)
-                if damaged.exists():
-                    shutil.rmtree(damaged)
                 (pathlib.Path(manager.directory) / str(step)).rename(damaged)
             log(f"{manager.directory}: checkpoint step {step} does not restore ({reason}); moved it to {damaged}")
             continue
@@ -566,6 +480,15 @@ def restore_latest_intact(manager: ocp.CheckpointManager, target, *,
         manager.reload()
         raise ValueError(f"{manager.directory}: no checkpoint restores (moved to {DAMAGED}/): " + "; ".join(errors))
     return None
+
+
+def _free_name(path: pathlib.Path) -> pathlib.Path:
+    """``path``, or ``path-2``, ``path-3``, ... : the first that does not exist."""
+    k, free = 1, path
+    while free.exists():
+        k += 1
+        free = path.with_name(f"{path.name}-{k}")
+    return free
 
 
 def restore_checkpoint(manager: ocp.CheckpointManager, target, step: int | None = None) -> tuple[TrainState, int]:

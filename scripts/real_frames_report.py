@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
-import platform
 import sys
 import time
 
@@ -31,26 +30,12 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from ds_pmnet_jax import checkpoints, inference, metrics  # noqa: E402
+from ds_pmnet_jax import checkpoints, inference, metrics, quiet, runtime  # noqa: E402
 from ds_pmnet_jax.data import layouts  # noqa: E402
 
 METRIC_ARGS = dict(rel_thresholds=(0.01, 0.05), delta_thresholds=(1.25,))
 COLUMNS = (("absrel", "AbsRel", ".4f"), ("delta<1.25", "δ<1.25 %", ".1f"), ("rel<0.05", "% within 5 %", ".1f"),
            ("rel<0.01", "% within 1 %", ".1f"))
-
-
-def cpu_name() -> str:
-    try:
-        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                name = line.split(":", 1)[1].strip()
-                flags = next((ln for ln in pathlib.Path("/proc/cpuinfo").read_text().splitlines()
-                              if ln.startswith("flags")), "")
-                ext = "AVX-512" if "avx512f" in flags else ("AVX2" if "avx2" in flags else "no AVX2")
-                return f"{name} ({ext})"
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def _dataset(scene, ids, num_views, height, width):
@@ -155,6 +140,7 @@ def main(argv=None) -> int:
     parser.add_argument("--calibration-png", default="",
                         help="reliability diagram of the first DS-PMNet model's P(|z - mu| < R2) (PNG)")
     args = parser.parse_args(argv)
+    quiet.silence_unactionable_warnings()
     results: dict[str, list[dict]] = {}
     calibration: dict[str, dict] = {}
     if args.prior_ids:
@@ -175,7 +161,7 @@ def main(argv=None) -> int:
         print(f"{name}: {len(results[name])} views in {time.time() - t0:.0f} s", file=sys.stderr, flush=True)
     size = f"{args.height}x{args.width}" if args.height else "native size"
     print(f"{pathlib.Path(args.scene).name}, references {args.ids} (sources from the same ids), {args.num_views} "
-          f"views, {size}, seed {args.seed}; CPU: {cpu_name()}\n")
+          f"views, {size}, seed {args.seed}; CPU: {runtime.cpu_description()}\n")
     print(table(results))
     for name, rel in calibration.items():
         print(f"\n{name}: calibration of the predicted P(|z - mu| < R2) (finest level, z units)\n")

@@ -149,6 +149,14 @@ def test_corrupt_or_missing_inputs_give_clear_errors(converted, tmp_path, capsys
     junk.write_text("hello")
     assert convert.main([str(junk), str(tmp_path / "y")]) == 1
     assert f"{junk}: not a torch checkpoint" in capsys.readouterr().err
+    # A folder where the checkpoint file belongs is named as a folder, not as missing.
+    for folder in (tmp_path / "ckpt_dir", tmp_path / "sd.npz"):
+        folder.mkdir()
+        assert convert.main([str(folder), str(tmp_path / "z")]) == 1
+        assert f"{folder}: a folder, not a" in capsys.readouterr().err
+    assert convert.main([str(tmp_path / "absent.ckpt"), str(tmp_path / "z")]) == 1
+    assert f"{tmp_path / 'absent.ckpt'}: no such file" in capsys.readouterr().err
+    assert not (tmp_path / "z").exists()
 
     with pytest.raises(ValueError, match="no such checkpoint"):
         checkpoints.load_variables(tmp_path / "nowhere")

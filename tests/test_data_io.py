@@ -777,3 +777,72 @@ def test_truncated_last_number_reads_the_prefix(tmp_path):
     assert io.read_cam(p).depth_max == 935.0
     p = write_text(tmp_path / "p.txt", PAIR_TEXT.replace("2\n0\n", "2\n1 0 7.25").rstrip("\n")[:-1])
     assert io.read_pair(p)[-1] == (2, [(0, 7.2)])
+
+
+def _tree(root: pathlib.Path) -> dict:
+    return {str(p.relative_to(root)): p.read_text() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_staged_folder_moves_into_place_and_a_failure_leaves_the_target_as_it_was(tmp_path):
+    target = tmp_path / "out"
+    (tmp_path / ".out.partial").mkdir()
+    (tmp_path / ".out.partial" / "stale.txt").write_text("from a killed run")
+    with io.staged_folder(target) as staged:
+        assert staged == tmp_path / ".out.partial" and not any(staged.iterdir())  # the stale copy is gone
+        (staged / "sub").mkdir()
+        (staged / "sub" / "a.txt").write_text("1")
+    assert _tree(target) == {"sub/a.txt": "1"} and sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+    # a non-empty target: staged files move over it, files only the target has stay
+    (target / "mine.txt").write_text("keep")
+    with io.staged_folder(target) as staged:
+        (staged / "sub").mkdir()
+        (staged / "sub" / "a.txt").write_text("2")
+    assert _tree(target) == {"mine.txt": "keep", "sub/a.txt": "2"}
+
+    with pytest.raises(RuntimeError, match="boom"):
+        with io.staged_folder(target) as staged:
+            (staged / "sub").mkdir()
+            (staged / "sub" / "a.txt").write_text("3")
+            raise RuntimeError("boom")
+    assert _tree(target) == {"mine.txt": "keep", "sub/a.txt": "2"}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+    with io.staged_folder(target, replace=True) as staged:
+        (staged / "b.txt").write_text("4")
+    assert _tree(target) == {"b.txt": "4"}
+
+
+def test_write_atomically_keeps_the_extension_and_leaves_no_temporary(tmp_path):
+    seen = []
+
+    def write(p):
+        seen.append(p)
+        io.write_image(p, np.full((2, 3, 3), 7, np.uint8))
+
+    io.write_atomically(tmp_path / "deep" / "x.png", write)
+    assert seen == [tmp_path / "deep" / ".x.partial.png"]
+    assert [p.name for p in (tmp_path / "deep").iterdir()] == ["x.png"]
+    np.testing.assert_array_equal(io.read_image(tmp_path / "deep" / "x.png"), 7)
+
+
+def test_a_jpeg_the_decoder_only_warns_about_is_an_error_naming_the_file(tmp_path, capfd):
+    rng = np.random.default_rng(0)
+    good = tmp_path / "good.jpg"
+    io.write_image(good, (rng.random((48, 64, 3)) * 255).astype(np.uint8))
+    data = bytearray(good.read_bytes())
+    flipped = tmp_path / "flipped.jpg"  # 40 bytes of the entropy-coded data inverted
+    for i in rng.choice(np.arange(len(data) // 2, len(data) - 2), 40, replace=False):
+        data[i] ^= 0xFF
+    flipped.write_bytes(bytes(data))
+    cut = tmp_path / "cut.jpg"
+    cut.write_bytes(good.read_bytes()[: len(data) * 3 // 4])
+    assert cv2.imread(str(flipped)) is not None  # OpenCV alone decodes it: the damage is only a warning
+    capfd.readouterr()
+    with pytest.raises(ValueError, match=rf"{re.escape(str(flipped))}: the JPEG decoder reports damaged data "
+                                         r"\(Corrupt JPEG data: "):
+        io.read_image(flipped)
+    with pytest.raises(ValueError, match=rf"{re.escape(str(cut))}: cannot decode image"):
+        io.read_image(cut)  # cut short: imdecode gives up (imread would warn and pad it with grey)
+    assert io.read_image(good).shape == (48, 64, 3)
+    assert capfd.readouterr().err == ""  # the warnings became the errors, not noise on stderr

@@ -559,6 +559,34 @@ def test_batches_shapes_and_epochs():
     assert [list(b["id"]) for b in plain] == [[0, 1, 2], [3, 4, 5], [6, 7, 8], [9]]
 
 
+def test_processes_load_their_rows_of_each_global_batch_and_pad_fills_the_last_one():
+    # 7 samples, global batch 4 over 2 processes: one batch per epoch (3 samples dropped), rows
+    # 0-1 on process 0 and 2-3 on process 1, whatever the worker count.
+    parts = []
+    for p, workers in ((0, 1), (1, 3)):
+        with pipeline.batch_iterator(ToyDataset(7), batch_size=4, seed=3, num_epochs=5, num_workers=workers,
+                                     process_index=p, process_count=2,
+                                     transform=lambda s: dict(s, x=s["x"] * 2)) as it:
+            parts.append(list(it))
+    assert [len(b) for b in parts] == [5, 5]
+    for k in range(5):
+        order = np.random.default_rng([3, k]).permutation(7)  # epoch k's order (epoch_permutation)
+        np.testing.assert_array_equal(parts[0][k]["id"], order[:2])
+        np.testing.assert_array_equal(parts[1][k]["id"], order[2:4])
+        np.testing.assert_array_equal(parts[1][k]["x"][:, 0, 0], 2 * order[2:4])  # transformed in the workers
+        assert parts[0][k]["weight"].dtype == np.float32 and list(parts[0][k]["weight"]) == [1, 1]
+    # pad: ceil(7 / 4) batches, the last filled by repeating its final sample with weight 0
+    with pipeline.batch_iterator(ToyDataset(7), batch_size=4, seed=0, shuffle=False, drop_last=False, pad=True,
+                                 num_epochs=1) as it:
+        padded = list(it)
+    assert [list(b["id"]) for b in padded] == [[0, 1, 2, 3], [4, 5, 6, 6]]
+    assert [list(b["weight"]) for b in padded] == [[1, 1, 1, 1], [1, 1, 1, 0]]
+    with pytest.raises(ValueError, match="global batch size 3 must be a multiple of the process count 2"):
+        pipeline.batch_iterator(ToyDataset(7), batch_size=3, seed=0, process_index=0, process_count=2)
+    with pytest.raises(ValueError, match="pad fills the incomplete last batch: it needs drop_last=False"):
+        pipeline.batch_iterator(ToyDataset(7), batch_size=3, seed=0, pad=True)
+
+
 def test_batches_determinism_and_seeds():
     def take(seed, n=8, workers=1):
         with pipeline.batch_iterator(ToyDataset(17), batch_size=4, seed=seed, num_workers=workers) as it:

@@ -13,7 +13,9 @@ The slow test runs the PatchmatchNet issue's acceptance check on the real DTU sc
 800x600) against the official fused cloud.
 """
 
+import contextlib
 import csv
+import io as text_io
 import json
 import pathlib
 import shutil
@@ -71,10 +73,13 @@ def first_run(weights, scenes, tmp_path_factory):
     out = tmp_path_factory.mktemp("eval")
     compiles_before = inference._predict_patchmatchnet._cache_size()
     start = time.perf_counter()
-    rc = evaluate.main(["--config", CONFIG, "--checkpoint", str(weights[0]), "--root", str(scenes["root"]),
-                        "--scenes", "good,bad", "--out", str(out), "--no-progress", *OVERRIDES])
+    said = text_io.StringIO()
+    with contextlib.redirect_stdout(said):
+        rc = evaluate.main(["--config", CONFIG, "--checkpoint", str(weights[0]), "--root", str(scenes["root"]),
+                            "--scenes", "good,bad", "--out", str(out), "--no-progress", *OVERRIDES])
     seconds = time.perf_counter() - start
-    return {"rc": rc, "out": out, "seconds": seconds,
+    print(said.getvalue())
+    return {"rc": rc, "out": out, "seconds": seconds, "said": said.getvalue(),
             "compiles": inference._predict_patchmatchnet._cache_size() - compiles_before}
 
 
@@ -107,6 +112,9 @@ def _read_report(out, scene):
 def test_every_output_matches_an_independent_route(first_run, weights, scenes, capsys):
     assert first_run["rc"] == 0
     assert first_run["compiles"] <= 1  # one input shape -> one compilation for both scenes
+    # and the user is told once, before it, naming the size (tqdm.write prints to stdout)
+    compiling = [line for line in first_run["said"].splitlines() if "compiling" in line]
+    assert compiling == [f"good view 0: compiling the model for {W}x{H} with 5 views..."], first_run["said"]
     out = first_run["out"] / "good"
     ids = list(range(5))
     ref = _reference_maps(weights[1], scenes["good"], ids)

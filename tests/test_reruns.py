@@ -8,6 +8,7 @@ depth metrics have a closed form, computed below in numpy from the generator's e
 
 import csv
 import dataclasses
+import hashlib
 import json
 import pathlib
 
@@ -16,7 +17,9 @@ import pytest
 from conftest import REPO_ROOT
 
 from ds_pmnet_jax import checkpoints, evaluate, inference
+from ds_pmnet_jax import config as config_lib
 from ds_pmnet_jax.data import io, synthetic
+from ds_pmnet_jax.models.ds_pmnet import DSPMNetConfig
 from ds_pmnet_jax.models.patchmatchnet import PatchmatchNetConfig
 
 CONFIG = str(REPO_ROOT / "configs" / "patchmatchnet_dtu.py")
@@ -270,3 +273,138 @@ def test_a_damaged_depth_map_is_computed_again_on_rerun(tmp_path, fake_predictor
     assert f"{damaged}: PFM data truncated" in said[0]
     assert damaged.read_bytes() == whole
     np.testing.assert_allclose(row["mae"], _reference(scene_a)["mae"], rtol=1e-12)
+
+
+# --------------------------------------------------------------------------------------------
+# (1) resuming keys a done view on what made it: settings, weights and input files
+# --------------------------------------------------------------------------------------------
+
+
+def _snapshot(folder: pathlib.Path) -> dict:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_outputs_made_otherwise_stop_a_rerun_before_anything_runs_and_overwrite_replaces_them(
+        tmp_path, fake_predictor, monkeypatch, capsys):
+    a, scene_a = _scene(tmp_path / "data" / "scene_a", 1)
+    out = tmp_path / "out"
+    monkeypatch.setattr(inference, "init_variables", lambda *args, **kwargs: WEIGHTS)
+    args = ["--config", CONFIG, "--init", "random", "--scene", str(a), "--out", str(out), "--no-progress",
+            "pictures=False", "fuse=False"]
+    assert evaluate.main(args + ["--num-views", "3"]) == 0
+    record = json.loads((out / "scene_a" / "made_by" / "00000000.json").read_text())
+    assert record["settings"] == evaluate.maps_settings(
+        dataclasses.replace(evaluate.EvalConfig(), num_views=3, pictures=False, fuse=False),
+        inference.weights_digest(WEIGHTS))
+    assert record["view_ids"] == [0] + record["listed_sources"][:2]
+    for rel, digest in record["inputs"].items():  # an independent SHA-256 of each file read
+        assert hashlib.sha256((a / rel).read_bytes()).hexdigest() == digest
+    assert sorted(record["inputs"]) == sorted(
+        [f"cams/{v:08d}_cam.txt" for v in record["view_ids"]] + [f"images/{v:08d}.png" for v in record["view_ids"]])
+    before = _snapshot(out)
+    capsys.readouterr()
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("a forward ran although the outputs were made otherwise")
+
+    monkeypatch.setattr(inference, "make_predict_fn",
+                        lambda model: inference.Predictor(model, ("depth", "confidence"), forbidden))
+    # Other settings (the issue's case: another view count), other weights, an edited input:
+    # each stops with exit 2 naming the difference, and the folder is byte-identical after.
+    assert evaluate.main(args + ["--num-views", "2"]) == 2
+    err = capsys.readouterr().err
+    assert f"{out / 'scene_a'}: 3 view(s) were made otherwise: num_views: 3 then, 2 now (views 0, 1, 2)" in err
+    assert "pass --overwrite" in err and "give another --out" in err
+    monkeypatch.setattr(inference, "init_variables", lambda *args, **kwargs: {"scale": np.float32(1.25)})
+    assert evaluate.main(args + ["--num-views", "3"]) == 2
+    assert "weights_sha256: " in capsys.readouterr().err
+    monkeypatch.setattr(inference, "init_variables", lambda *args, **kwargs: WEIGHTS)
+    image = a / "images" / "00000002.png"
+    original = image.read_bytes()
+    io.write_image(image, np.zeros((H, W, 3), np.uint8))
+    assert evaluate.main(args + ["--num-views", "3"]) == 2
+    err = capsys.readouterr().err
+    assert "images/00000002.png: changed since" in err and "3 view(s)" in err  # a source of views 0 and 1 too
+    assert _snapshot(out) == before  # eval_config.json included: not rewritten for outputs it did not make
+    image.write_bytes(original)
+
+    # Another model is named by the dotted key of its config class.
+    cfg = evaluate.EvalConfig(model=PatchmatchNetConfig(), num_views=3, fuse=False, pictures=False)
+    made_by = evaluate.maps_settings(dataclasses.replace(cfg, model=DSPMNetConfig()),
+                                     inference.weights_digest(WEIGHTS))
+    reader = inference.SceneReader(a, num_views=3)
+    found = inference.outputs_made_otherwise(reader, out / "scene_a", made_by)
+    assert any(line.startswith("model.__class__: 'ds_pmnet_jax.models.patchmatchnet.PatchmatchNetConfig' then, "
+                               "'ds_pmnet_jax.models.ds_pmnet.DSPMNetConfig' now") for line in found)
+
+    # --overwrite computes every view again with the new settings and records them.
+    monkeypatch.setattr(inference, "make_predict_fn",
+                        lambda model: inference.Predictor(model, ("depth", "confidence"), _constant_depth))
+    assert evaluate.main(args + ["--num-views", "2", "--overwrite"]) == 0
+    record = json.loads((out / "scene_a" / "made_by" / "00000000.json").read_text())
+    assert record["settings"]["num_views"] == 2 and len(record["view_ids"]) == 2
+    assert config_lib.load_json(out / "eval_config.json").num_views == 2
+    report = json.loads((out / "scene_a" / "report.json").read_text())
+    assert sorted(report["inferred"]) == [0, 1, 2]
+    # ... and the same command again resumes: nothing runs.
+    assert evaluate.main(args + ["--num-views", "2"]) == 0
+    assert sorted(json.loads((out / "scene_a" / "report.json").read_text())["skipped"]) == [0, 1, 2]
+
+
+def test_a_view_without_its_record_is_computed_again(tmp_path, fake_predictor):
+    """Outputs whose record is missing (stopped after the maps, or an older version) are not
+    trusted: the view runs again and gets one."""
+    a, scene_a = _scene(tmp_path / "data" / "scene_a", 1)
+    out = tmp_path / "out"
+    evaluate.run(CFG, WEIGHTS, [a], out, progress=False, log=lambda m: None)
+    (out / "scene_a" / "made_by" / "00000001.json").unlink()
+    logs = []
+    result = evaluate.run(CFG, WEIGHTS, [a], out, progress=False, log=logs.append)
+    report = result["results"]["scene_a"]["report"]
+    assert report.inferred == [1] and sorted(report.skipped) == [0, 2]
+    assert (out / "scene_a" / "made_by" / "00000001.json").is_file()
+    np.testing.assert_allclose(result["rows"][0]["mae"], _reference(scene_a)["mae"], rtol=1e-12)
+
+
+# --------------------------------------------------------------------------------------------
+# unusable scenes stop the run before random weights compile; --strict fails on any failure
+# --------------------------------------------------------------------------------------------
+
+
+def test_no_usable_scene_stops_before_the_model_is_built_and_strict_fails_on_a_failed_view(
+        tmp_path, fake_predictor, monkeypatch, capsys):
+    def forbidden(*args, **kwargs):
+        raise AssertionError("random weights were initialised (compiled) for scenes that cannot be read")
+
+    monkeypatch.setattr(inference, "init_variables", forbidden)
+    (tmp_path / "no_pair").mkdir()
+    args = ["--config", CONFIG, "--init", "random", "--out", str(tmp_path / "out"), "--no-progress"]
+    assert evaluate.main(args + ["--scene", str(tmp_path / "nowhere"), "--scene", str(tmp_path / "no_pair")]) == 2
+    err = capsys.readouterr().err
+    assert f"no scene to evaluate: {tmp_path / 'nowhere'}: not a folder; {tmp_path / 'no_pair' / 'pair.txt'}: " \
+           "not found (not a scene folder)" in err
+    assert not (tmp_path / "out").exists()
+
+    a, _ = _scene(tmp_path / "data" / "scene_a", 1)
+    (a / "images" / "00000001.png").unlink()  # view 1 fails; views 0 and 2 use another source
+    monkeypatch.setattr(inference, "init_variables", lambda *args, **kwargs: WEIGHTS)
+    args += ["--scene", str(a), "--num-views", "2", "fuse=False", "pictures=False"]
+    assert evaluate.main(args) == 0
+    assert evaluate.main(args + ["--strict"]) == 3
+    captured = capsys.readouterr()
+    assert "error: --strict: 1 problem(s)" in captured.err and "image missing" in captured.out
+    # The substituted source is said when it happens, not only in report.json.
+    said = captured.out.splitlines()
+    assert any(line.startswith("scene_a view 0: source 1 skipped (") for line in said), captured.out
+
+    # The failure names the file once (the readers name their file themselves).
+    missing = [line for line in said if "FAILED to load" in line]
+    assert len(missing) == 2 and all(line.count(str(a / "images" / "00000001.jpg")) == 1 for line in missing), missing
+
+    # A source of another size names that source's image (here every view has one: exit 1).
+    io.write_image(a / "images" / "00000001.png", np.zeros((H, W + 8, 3), np.uint8))
+    assert evaluate.main(args[:-4] + ["--num-views", "3", "fuse=False", "pictures=False", "--overwrite"]) == 1
+    out = capsys.readouterr().out
+    wrong = [line for line in out.splitlines() if "FAILED to load" in line and "view 2:" in line]
+    assert wrong and f"({a / 'images' / '00000001.png'}: source view 1 is {W + 8}x{H}, the reference 2 {W}x{H}" \
+        in wrong[0], out

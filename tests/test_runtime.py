@@ -42,3 +42,41 @@ def test_adding_flags_after_the_backend_started_is_an_error():
     jax.devices()
     with pytest.raises(RuntimeError, match="before JAX starts"):
         runtime.add_xla_flags("--xla_cpu_experimental_ynn_fusion_type=")
+
+
+def test_the_compilation_cache_defaults_to_the_users_cache_folder_and_can_be_turned_off(tmp_path):
+    """In child processes (the cache is process-wide JAX state): the default folder under $HOME,
+    $DS_PMNET_CACHE_DIR, and '' for off; a compile then writes an entry into the folder."""
+    code = (
+        "import sys, jax, jax.numpy as jnp\n"
+        "from ds_pmnet_jax import runtime\n"
+        "arg = None if sys.argv[1] == 'default' else sys.argv[1]\n"
+        "path = runtime.enable_compilation_cache(arg)\n"
+        "jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.0)\n"
+        "jax.jit(lambda x: jnp.sin(x) * 3.0)(jnp.ones(7)).block_until_ready()\n"
+        "print(path)\n"
+    )
+
+    def run(arg, **env):
+        full = {k: v for k, v in os.environ.items() if k != "DS_PMNET_CACHE_DIR"}
+        full.update(HOME=str(tmp_path / "home"), JAX_PLATFORMS="cpu", **env)
+        done = subprocess.run([sys.executable, "-c", code, arg], env=full, capture_output=True, text=True,
+                              check=True)
+        return done.stdout.strip().splitlines()[-1]
+
+    default = tmp_path / "home" / ".cache" / "ds_pmnet_jax" / "jax_compilation_cache"
+    assert run("default") == str(default) and any(default.iterdir())
+    assert run("default", DS_PMNET_CACHE_DIR=str(tmp_path / "env")) == str(tmp_path / "env")
+    assert any((tmp_path / "env").iterdir())
+    assert run(str(tmp_path / "arg")) == str(tmp_path / "arg") and any((tmp_path / "arg").iterdir())
+    assert run("") == "None" and run("default", DS_PMNET_CACHE_DIR="") == "None"
+
+
+def test_cpu_description_names_the_model_and_the_vector_extensions(tmp_path):
+    info = tmp_path / "cpuinfo"
+    core = ("processor\t: {i}\nmodel name\t: AMD EPYC 7B13\n"
+            "flags\t\t: fpu sse sse2 avx fma avx2 bmi2\n\n")
+    info.write_text(core.format(i=0) + core.format(i=1))
+    assert runtime.cpu_description(info) == f"AMD EPYC 7B13 (avx2, fma), {os.cpu_count()} cores"
+    info.write_text("model name\t: Intel Xeon\nflags\t: avx512f avx512_vnni avx2 fma\n")
+    assert runtime.cpu_description(info).startswith("Intel Xeon (avx512f, avx512_vnni, avx2, fma)")

@@ -229,15 +229,44 @@ def test_a_damaged_latest_checkpoint_is_moved_aside_and_the_one_before_restores(
     assert training.save_checkpoint(manager, two, data_step=2)  # the step number is free again
     manager.wait_until_finished()
     assert training.restore_latest_intact(manager, target, log=said.append)[2] == 2
-    # Nothing restores: an error naming the folder; every damaged step is kept.
+    # Nothing restores: an error naming the folder; every damaged step is kept, the second
+    # damaged step 2 beside the first.
     for step_dir in ("1", "2"):
         for f in (tmp_path / "ckpt" / step_dir).rglob("*"):
             if f.is_file() and f.stat().st_size > 1000:
                 f.write_bytes(b"")
     with pytest.raises(ValueError, match=r"ckpt: no checkpoint restores"):
         training.restore_latest_intact(manager, target, log=said.append)
-    assert sorted(p.name for p in (tmp_path / "ckpt" / "damaged").iterdir()) == ["1", "2"]
+    assert sorted(p.name for p in (tmp_path / "ckpt" / "damaged").iterdir()) == ["1", "2", "2-2"]
     manager.close()
+
+
+def test_resuming_with_another_model_or_data_config_stops_before_config_json_is_rewritten(tmp_path, capsys):
+    """Issue #14 item 5: the check comes first, and config.json is written only when the run goes on."""
+    from ds_pmnet_jax import train as train_lib
+
+    workdir = tmp_path / "run"
+    base = config_lib.load_config(SYNTHETIC_CPU, ["train.compilation_cache_dir=''"])
+    (workdir / "checkpoints" / "30").mkdir(parents=True)  # a step was saved under base
+    config_lib.save_json(base, workdir / "config.json")
+    written = (workdir / "config.json").read_bytes()
+    changed = config_lib.apply_overrides(base, ["model.propagation=fixed", "data.synthetic.num_train_scenes=7"])
+    with pytest.raises(ValueError) as info:
+        train_lib.train_and_evaluate(changed, workdir)
+    message = str(info.value)
+    assert "holds checkpoints trained with other settings" in message
+    assert "model.propagation: 'plane_flow' -> 'fixed'" in message
+    assert f"data.synthetic.num_train_scenes: {base.data.synthetic.num_train_scenes!r} -> 7" in message
+    assert f"train.init_from={workdir}" in message and "train.allow_config_change=True" in message
+    assert (workdir / "config.json").read_bytes() == written and not (workdir / "data").exists()
+    # Loading settings, the loop's own settings, and an explicit allowance pass the check.
+    train_lib._check_resumed_config(config_lib.apply_overrides(
+        base, ["data.num_workers=7", "data.prefetch=5", "train.num_steps=999", "optim.learning_rate=0.5"]), workdir)
+    train_lib._check_resumed_config(config_lib.apply_overrides(changed, ["train.allow_config_change=True"]), workdir)
+    assert "resuming with changed settings (train.allow_config_change): model.propagation" in capsys.readouterr().err
+    # No saved step: nothing depends on the old config.json.
+    shutil.rmtree(workdir / "checkpoints" / "30")
+    train_lib._check_resumed_config(changed, workdir)
 
 
 def test_matcher_partition_on_the_model_params():
@@ -298,23 +327,6 @@ def test_batch_size_must_divide_over_devices():
     assert training.check_batch_size(4, mesh, process_count=2) == 2
     with pytest.raises(ValueError, match="multiple of the device count 2"):
         training.check_batch_size(3, mesh)
-
-
-def test_process_batches_partition_the_global_batch():
-    data = [{"x": np.array([i], np.int64)} for i in range(7)]
-    parts = [training.ProcessBatches(data, 4, 5, seed=3, process_index=p, process_count=2) for p in (0, 1)]
-    assert parts[0].per_epoch == 1  # 7 samples, batch 4: one batch per epoch, 3 samples dropped
-    for k in range(5):
-        idx, _ = parts[0].global_indices(k)
-        order = np.random.default_rng([3, k]).permutation(7)  # epoch k's order (pipeline.epoch_permutation)
-        np.testing.assert_array_equal(idx, order[:4])
-        got = np.concatenate([parts[p][k]["x"][:, 0] for p in (0, 1)])
-        np.testing.assert_array_equal(got, order[:4])
-    padded = training.ProcessBatches(data, 4, shuffle=False, pad=True, process_index=0, process_count=1)
-    assert len(padded) == 2
-    last = padded[1]
-    np.testing.assert_array_equal(last["x"][:, 0], [4, 5, 6, 6])
-    np.testing.assert_array_equal(last["weight"], [1, 1, 1, 0])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -483,6 +495,8 @@ def reference_run(tmp_path_factory):
 def test_run_writes_config_metrics_events_pictures_checkpoints(reference_run):
     wd, cfg = reference_run.workdir, reference_run.cfg
     assert config_lib.load_json(wd / "config.json") == cfg
+    said = open(f"{wd}.log").read().splitlines()
+    assert said.count("train: compiling the training step (the first step includes it)...") == 1
     train = _train_records(wd)
     assert sorted(train) == list(range(1, NUM_STEPS + 1))
     assert all(np.isfinite(r["train/loss"]) and r["train/finite"] == 1.0 for r in train.values())

@@ -65,7 +65,6 @@ import dataclasses
 import math
 import os
 import re
-import shutil
 import struct
 import sys
 from collections.abc import Mapping, Sequence
@@ -1241,31 +1240,8 @@ def import_colmap(
             f"e.g. {missing[0]}"
         )
 
-    final_dir = out_dir
-    out_dir = os.path.join(os.path.dirname(os.path.abspath(final_dir)), f".{os.path.basename(final_dir)}.partial")
-    shutil.rmtree(out_dir, ignore_errors=True)  # left by an import that was stopped
-    try:
-        written = _write_views(views, sources, out_dir, scale, max_size, image_ext, progress)
-    except BaseException:
-        shutil.rmtree(out_dir, ignore_errors=True)
-        raise
-    _move_into_place(out_dir, final_dir)
-    return written
-
-
-def _move_into_place(partial: str, final: str) -> None:
-    """Rename ``partial`` to ``final`` (absent or empty), or move its files over ``final``'s."""
-    if not os.path.isdir(final) or not os.listdir(final):
-        if os.path.isdir(final):
-            os.rmdir(final)
-        os.replace(partial, final)
-        return
-    for root, _, files in os.walk(partial):
-        target = os.path.join(final, os.path.relpath(root, partial))
-        os.makedirs(target, exist_ok=True)
-        for name in files:
-            os.replace(os.path.join(root, name), os.path.join(target, name))
-    shutil.rmtree(partial)
+    with io.staged_folder(out_dir) as staged:
+        return _write_views(views, sources, os.fspath(staged), scale, max_size, image_ext, progress)
 
 
 def _write_views(views, sources, out_dir, scale, max_size, image_ext, progress) -> MVSViews:

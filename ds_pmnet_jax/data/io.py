@@ -17,10 +17,17 @@ trail the expected content, so a damaged file fails loudly instead of giving a w
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import os
+import pathlib
 import re
+import shutil
+import sys
+import tempfile
+import threading
+from collections.abc import Callable, Iterator
 
 import cv2
 import numpy as np
@@ -37,6 +44,9 @@ __all__ = [
     "write_pfm",
     "read_image",
     "write_image",
+    "check_output_folder",
+    "write_atomically",
+    "staged_folder",
 ]
 
 # A decimal number as written by C/Python printf (no underscores, no hex, no nan/inf).
@@ -603,10 +613,43 @@ def read_image(path) -> np.ndarray:
     """
     with open(path, "rb") as f:
         buf = np.frombuffer(f.read(), np.uint8)
-    image = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
+    if buf[:2].tobytes() == b"\xff\xd8":  # JPEG: libjpeg reports damage only as a warning
+        image, said = _decode_jpeg(buf)
+        if said:
+            raise _fail(path, None, f"the JPEG decoder reports damaged data ({said}); its rows would be garbage")
+    else:
+        image = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
     if image is None or image.ndim != 3 or image.shape[2] != 3:
         raise _fail(path, None, "cannot decode image (corrupt or unsupported format)")
     return np.ascontiguousarray(image[:, :, ::-1])
+
+
+# libjpeg's warnings about damaged data (jerror.h), which it prints to stderr and then decodes on.
+_JPEG_DAMAGE = re.compile(r"Corrupt JPEG data|Premature end of JPEG file|Invalid JPEG|Bogus|"
+                          r"Unsupported marker|Warning: unknown JFIF|Inconsistent progression")
+# One JPEG decode at a time: stderr (file descriptor 2) is the process's, so it is redirected
+# only under this lock, and what other threads write meanwhile is passed on.
+_STDERR_LOCK = threading.Lock()
+
+
+def _decode_jpeg(buf: np.ndarray) -> tuple[np.ndarray | None, str]:
+    """``cv2.imdecode`` with libjpeg's stderr warnings captured: ``(image, damage warnings)``."""
+    with _STDERR_LOCK, tempfile.TemporaryFile() as caught:
+        sys.stderr.flush()
+        saved = os.dup(2)
+        os.dup2(caught.fileno(), 2)
+        try:
+            image = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        caught.seek(0)
+        text = caught.read().decode(errors="replace")
+    damage = [line.strip() for line in text.splitlines() if _JPEG_DAMAGE.search(line)]
+    other = "".join(line + "\n" for line in text.splitlines() if line.strip() and not _JPEG_DAMAGE.search(line))
+    if other:  # not the decoder's: another thread's output, kept
+        sys.stderr.write(other)
+    return image, "; ".join(damage)
 
 
 def write_image(path, image) -> None:
@@ -644,3 +687,46 @@ def check_output_folder(path, what: str) -> None:
     if os.path.exists(path) and not os.path.isdir(path):
         raise ValueError(f"{what} {path}: an existing file, not a folder; give a folder (it is created if missing)")
 
+
+
+def write_atomically(path, write: Callable[[pathlib.Path], None]) -> None:
+    """Call ``write(tmp)`` on a temporary file beside ``path``, then rename it to ``path``: a
+    file that exists is complete, which is what resuming relies on. The temporary
+    (``.STEM.partial.EXT``) keeps the extension, because OpenCV picks the format from it."""
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.partial{path.suffix}")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+@contextlib.contextmanager
+def staged_folder(final, *, replace: bool = False) -> Iterator[pathlib.Path]:
+    """Yield a hidden sibling ``.NAME.partial`` of the folder ``final`` to write into; when the
+    ``with`` body returns, move it into place.
+
+    A body that raises (or is interrupted) removes the staged folder and leaves ``final`` as it
+    was; one left by a killed process is removed on entry. An absent or empty ``final`` is
+    replaced by a rename. A non-empty one is removed first when ``replace``; otherwise the staged
+    files are moved over ``final``'s, and files that only ``final`` has stay.
+    """
+    final = pathlib.Path(os.path.abspath(os.fspath(final)))
+    staged = final.with_name(f".{final.name}.partial")
+    shutil.rmtree(staged, ignore_errors=True)
+    staged.mkdir(parents=True)
+    try:
+        yield staged
+    except BaseException:
+        shutil.rmtree(staged, ignore_errors=True)
+        raise
+    if final.is_dir() and any(final.iterdir()) and not replace:
+        for root, _, files in os.walk(staged):
+            target = final / os.path.relpath(root, staged)
+            target.mkdir(parents=True, exist_ok=True)
+            for name in files:
+                os.replace(os.path.join(root, name), target / name)
+        shutil.rmtree(staged)
+        return
+    if final.is_dir():
+        shutil.rmtree(final)
+    os.replace(staged, final)

@@ -56,6 +56,12 @@ __all__ = [
     "resize_views",
     "crop_views",
     "crop_to_multiple",
+    "centre_crop_box",
+    "check_target_size",
+    "clean_depth",
+    "depth_in_range",
+    "read_mask_png",
+    "find_image",
     "TestFolderDataset",
     "DTUTrainDataset",
     "BlendedMVSDataset",
@@ -267,13 +273,58 @@ def crop_to_multiple(images, K, depth, multiple: int = 8):
         ValueError: the image is smaller than ``multiple`` in either dimension.
     """
     images = np.asarray(images)
-    H, W = images.shape[1:3]
-    h, w = (H // multiple) * multiple, (W // multiple) * multiple
-    if h == 0 or w == 0:
-        raise ValueError(f"a {H} x {W} image cannot be cropped to a multiple of {multiple}")
-    if (h, w) == (H, W):
+    top, left, h, w = centre_crop_box(*images.shape[1:3], multiple)
+    if (h, w) == images.shape[1:3]:
         return images, np.array(K, copy=True), depth
-    return crop_views(images, K, depth, (H - h) // 2, (W - w) // 2, h, w)
+    return crop_views(images, K, depth, top, left, h, w)
+
+
+def centre_crop_box(height: int, width: int, multiple: int = 8) -> tuple[int, int, int, int]:
+    """``(top, left, h, w)`` of the centre crop of a ``height x width`` image to the largest
+    multiple of ``multiple`` (the extra row/column goes to the bottom/right): the one crop rule
+    of training, evaluation and inference.
+
+    Raises:
+        ValueError: the image is smaller than ``multiple`` in either dimension.
+    """
+    h, w = (height // multiple) * multiple, (width // multiple) * multiple
+    if h == 0 or w == 0:
+        raise ValueError(f"a {height} x {width} image cannot be cropped to a multiple of {multiple}")
+    return (height - h) // 2, (width - w) // 2, h, w
+
+
+def check_target_size(height, width, multiple: int = 8) -> None:
+    """Raise ``ValueError`` unless ``(height, width)`` is ``(None, None)`` or both positive
+    multiples of ``multiple``."""
+    if (height is None) != (width is None):
+        raise ValueError("give both height and width, or neither")
+    if height is not None and (height % multiple or width % multiple or height < 1 or width < 1):
+        raise ValueError(f"requested size {height} x {width} is not a positive multiple of {multiple}")
+
+
+def clean_depth(depth: np.ndarray) -> np.ndarray:
+    """A GT depth map as the loss reads it: float32, 0 wherever it is not finite and positive."""
+    return np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
+
+
+def depth_in_range(depth_gt: np.ndarray, dmin: float, dmax: float) -> np.ndarray:
+    """``[H, W]`` bool: the valid GT pixels, those with a depth inside the view's range
+    (compared in float32, as the model's range is)."""
+    return (depth_gt > 0) & (depth_gt >= np.float32(dmin)) & (depth_gt <= np.float32(dmax))
+
+
+def read_mask_png(path, threshold: int = 127) -> np.ndarray:
+    """8-bit mask image -> bool ``[H, W]`` (``> threshold`` is object; colour masks use channel 0)."""
+    return io.read_image(path)[:, :, 0] > threshold
+
+
+def find_image(folder, stem: str) -> pathlib.Path | None:
+    """``folder/stem`` with the first of the image extensions (.jpg, .png, .jpeg) that exists, or None."""
+    for ext in _IMAGE_EXTS:
+        p = pathlib.Path(folder) / (stem + ext)
+        if p.is_file():
+            return p
+    return None
 
 
 # --------------------------------------------------------------------------------------------
@@ -295,13 +346,6 @@ class _ViewFiles:
     K: np.ndarray  # for the image as stored
     E: np.ndarray
     depth_range: tuple[float, float]
-
-
-def _check_target(height, width, multiple: int) -> None:
-    if (height is None) != (width is None):
-        raise ValueError("give both height and width, or neither")
-    if height is not None and (height % multiple or width % multiple or height < 1 or width < 1):
-        raise ValueError(f"requested size {height} x {width} is not a positive multiple of {multiple}")
 
 
 def _assemble(
@@ -333,21 +377,17 @@ def _assemble(
         if len(sizes) != 1:
             raise ValueError(f"{scene} view {ref_id}: views differ in size {sorted(sizes)}; pass height and width")
         stacked = np.stack(images)
-        H, W = stacked.shape[1:3]
-        h, w = (H // multiple) * multiple, (W // multiple) * multiple
-        if h == 0 or w == 0:
-            raise ValueError(f"{scene} view {ref_id}: a {H} x {W} image cannot be cropped to a multiple of {multiple}")
-        top, left = (H - h) // 2, (W - w) // 2  # as crop_to_multiple
+        try:
+            top, left, h, w = centre_crop_box(*stacked.shape[1:3], multiple)
+        except ValueError as e:
+            raise ValueError(f"{scene} view {ref_id}: {e}") from None
         stacked, K, depth = crop_views(stacked, K, depth, top, left, h, w)
         if object_mask is not None:
             object_mask = object_mask[top : top + h, left : left + w]
     H, W = stacked.shape[1:3]
     dmin, dmax = views[0].depth_range
-    if depth is None:
-        depth_gt = np.zeros((H, W), np.float32)
-    else:
-        depth_gt = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
-    mask = (depth_gt > 0) & (depth_gt >= np.float32(dmin)) & (depth_gt <= np.float32(dmax))
+    depth_gt = np.zeros((H, W), np.float32) if depth is None else clean_depth(depth)
+    mask = depth_in_range(depth_gt, dmin, dmax)
     return {
         "images": stacked.astype(np.float32) / np.float32(255.0),
         "K": K.astype(np.float32),
@@ -362,11 +402,6 @@ def _assemble(
     }
 
 
-def _read_mask_png(path: pathlib.Path, threshold: int = 127) -> np.ndarray:
-    """8-bit mask image -> bool ``[H, W]`` (``> threshold`` is object; colour masks use channel 0)."""
-    return io.read_image(path)[:, :, 0] > threshold
-
-
 class _Base:
     """Index of entries + shared view selection. Subclasses provide ``_load(entry, view_ids)``."""
 
@@ -375,7 +410,7 @@ class _Base:
         io.check_depth_line(depth_line)  # at construction: a typo must not wait for the first sample
         if num_views < 1:
             raise ValueError(f"num_views must be >= 1, got {num_views}")
-        _check_target(height, width, multiple)
+        check_target_size(height, width, multiple)
         self.num_views = int(num_views)
         self.height, self.width = height, width
         self.multiple = int(multiple)
@@ -457,11 +492,10 @@ def parse_view_ids(spec: str) -> list[int]:
 
 
 def _find_image(folder: pathlib.Path, stem: str) -> pathlib.Path:
-    for ext in _IMAGE_EXTS:
-        p = folder / (stem + ext)
-        if p.is_file():
-            return p
-    raise ValueError(f"{folder / stem}.jpg|png: image missing")
+    found = find_image(folder, stem)
+    if found is None:
+        raise ValueError(f"{folder / stem}.jpg|png: image missing")
+    return found
 
 
 # --------------------------------------------------------------------------------------------
@@ -567,7 +601,7 @@ class TestFolderDataset(_Base):
         if depth is not None and depth.ndim != 2:
             raise ValueError(f"{depth_path}: GT depth must have one channel")
         mask_path = d / "masks" / f"{entry.ref_id:08d}.png"
-        object_mask = _read_mask_png(mask_path) if mask_path.is_file() else None
+        object_mask = read_mask_png(mask_path) if mask_path.is_file() else None
         return _assemble(scene=entry.scene, ref_id=entry.ref_id, view_ids=view_ids, views=views, depth=depth,
                          object_mask=object_mask, height=self.height, width=self.width,
                          multiple=self.multiple, half_pixel=self.half_pixel)
@@ -658,7 +692,7 @@ class DTUTrainDataset(_Base):
             depth = io.read_pfm(folder / f"depth_map_{vid:04d}.pfm")
             mask_path = folder / f"depth_visual_{vid:04d}.png"
             # PatchmatchNet's threshold: depth_visual is not strictly 0/255.
-            mask = _read_mask_png(mask_path, 10) if mask_path.is_file() else None
+            mask = read_mask_png(mask_path, 10) if mask_path.is_file() else None
             for name, a in (("depth", depth), ("mask", mask)):
                 if a is not None and a.shape[:2] != self._RAW_SIZE:
                     raise ValueError(f"{folder}: {name} of view {vid} is {a.shape[:2]}, expected {self._RAW_SIZE}")
@@ -671,7 +705,7 @@ class DTUTrainDataset(_Base):
         folder = self.root / "Depths" / f"{scan}_train"
         depth = io.read_pfm(folder / f"depth_map_{vid:04d}.pfm")
         mask_path = folder / f"depth_visual_{vid:04d}.png"
-        mask = _read_mask_png(mask_path, 10) if mask_path.is_file() else None
+        mask = read_mask_png(mask_path, 10) if mask_path.is_file() else None
         return (resize_nearest(depth, H, W, half_pixel=self.half_pixel),
                 None if mask is None else resize_nearest(mask, H, W, half_pixel=self.half_pixel))
 

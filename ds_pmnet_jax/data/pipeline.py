@@ -1,9 +1,17 @@
-"""Seeded, resumable batch iterator with background prefetch (numpy only).
+"""Seeded, resumable batch iterator with background prefetch (numpy only); the one batching
+path of training, validation and the library.
 
 Order: epoch ``e`` visits the dataset in the permutation ``np.random.default_rng([seed,
 e]).permutation(n)`` (or ``0..n-1`` without shuffling) and cuts it into consecutive batches. The
 global step ``s`` is batch ``s % per_epoch`` of epoch ``s // per_epoch``, so an iterator started
 at ``start_step=s`` yields exactly the batches an uninterrupted one yields from step ``s`` on.
+With ``pad`` (and ``drop_last=False``) the incomplete last batch of an epoch is filled up to
+``batch_size`` by repeating its final sample, and each batch carries ``weight [B]`` float32 (1,
+0 for padding), so every batch has one shape.
+
+Several processes (data parallelism over hosts): with ``process_count`` P, process ``p`` loads
+only rows ``p B/P .. (p+1) B/P - 1`` of each global batch of ``B``, the same rows whatever
+``num_workers`` is; P iterators with the same arguments together load each global batch once.
 
 Threads: one producer thread fills a bounded queue of ``prefetch`` batches; inside it,
 ``num_workers`` threads load the samples of a batch in parallel (OpenCV decoding releases the
@@ -18,10 +26,11 @@ import concurrent.futures
 import math
 import queue
 import threading
+from collections.abc import Callable
 
 import numpy as np
 
-__all__ = ["epoch_permutation", "batch_plan", "collate", "BatchIterator", "batch_iterator"]
+__all__ = ["epoch_permutation", "batch_plan", "process_rows", "collate", "BatchIterator", "batch_iterator"]
 
 
 def epoch_permutation(n: int, seed: int, epoch: int, shuffle: bool = True) -> np.ndarray:
@@ -36,16 +45,20 @@ def _per_epoch(n: int, batch_size: int, drop_last: bool) -> int:
 
 
 def batch_plan(n: int, *, batch_size: int, seed: int, shuffle: bool = True, drop_last: bool = True,
-               start_step: int = 0, num_epochs: int | None = None):
-    """Yield ``(step, epoch, indices)`` from global step ``start_step`` on.
+               pad: bool = False, start_step: int = 0, num_epochs: int | None = None):
+    """Yield ``(step, epoch, indices, weight)`` from global step ``start_step`` on.
 
-    ``num_epochs`` None runs forever; otherwise the plan ends after that many epochs (counting
-    from epoch 0, so a resumed plan ends at the same place as an uninterrupted one).
+    ``indices`` are the dataset rows of the global batch; ``weight`` is float32 ones, with 0 for
+    the rows ``pad`` added. ``num_epochs`` None runs forever; otherwise the plan ends after that
+    many epochs (counting from epoch 0, so a resumed plan ends at the same place as an
+    uninterrupted one).
     """
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     if start_step < 0:
         raise ValueError(f"start_step must be >= 0, got {start_step}")
+    if pad and drop_last:
+        raise ValueError("pad fills the incomplete last batch: it needs drop_last=False")
     per_epoch = _per_epoch(n, batch_size, drop_last)
     if per_epoch == 0:
         raise ValueError(f"a dataset of {n} samples gives no batch of {batch_size} (drop_last={drop_last})")
@@ -54,8 +67,25 @@ def batch_plan(n: int, *, batch_size: int, seed: int, shuffle: bool = True, drop
         epoch, b = divmod(step, per_epoch)
         order = epoch_permutation(n, seed, epoch, shuffle)
         for j in range(b, per_epoch):
-            yield step, epoch, order[j * batch_size : (j + 1) * batch_size]
+            indices = order[j * batch_size : (j + 1) * batch_size]
+            weight = np.ones(len(indices), np.float32)
+            if pad and len(indices) < batch_size:
+                weight = np.concatenate([weight, np.zeros(batch_size - len(indices), np.float32)])
+                indices = np.concatenate([indices, np.full(batch_size - len(indices), indices[-1], indices.dtype)])
+            yield step, epoch, indices, weight
             step += 1
+
+
+def process_rows(batch_size: int, process_index: int, process_count: int) -> slice:
+    """The rows of a global batch of ``batch_size`` that process ``process_index`` of
+    ``process_count`` loads. Raises ``ValueError`` unless the count divides the batch."""
+    if process_count < 1 or not 0 <= process_index < process_count:
+        raise ValueError(f"process {process_index} of {process_count}: not a valid process")
+    if batch_size % process_count:
+        raise ValueError(f"the global batch size {batch_size} must be a multiple of the process count "
+                         f"{process_count}")
+    local = batch_size // process_count
+    return slice(process_index * local, (process_index + 1) * local)
 
 
 def collate(samples: list[dict]) -> dict:
@@ -98,18 +128,24 @@ def _put(q: queue.Queue, stop: threading.Event, item) -> bool:
     return False
 
 
-def _produce(dataset, first, plan, q: queue.Queue, stop: threading.Event, num_workers: int) -> None:
+def _produce(dataset, first, plan, rows: slice, transform, q: queue.Queue, stop: threading.Event,
+             num_workers: int) -> None:
     pool = (concurrent.futures.ThreadPoolExecutor(num_workers, thread_name_prefix="batch_worker")
             if num_workers > 1 else None)
+
+    def load(i):
+        sample = dataset[int(i)]
+        return sample if transform is None else transform(sample)
+
     try:
         item = first
         while item is not None and not stop.is_set():
-            _, _, indices = item
-            if pool is None:
-                samples = [dataset[int(i)] for i in indices]
-            else:
-                samples = list(pool.map(lambda i: dataset[int(i)], indices))
-            if not _put(q, stop, collate(samples)):
+            _, _, indices, weight = item
+            indices, weight = indices[rows], weight[rows]
+            samples = [load(i) for i in indices] if pool is None else list(pool.map(load, indices))
+            batch = collate(samples)
+            batch["weight"] = weight
+            if not _put(q, stop, batch):
                 return
             item = next(plan, None)
         _put(q, stop, _END)
@@ -128,13 +164,16 @@ class BatchIterator:
     """
 
     def __init__(self, dataset, *, batch_size: int, seed: int, shuffle: bool = True, drop_last: bool = True,
-                 prefetch: int = 2, start_step: int = 0, num_workers: int = 1, num_epochs: int | None = None):
+                 pad: bool = False, prefetch: int = 2, start_step: int = 0, num_workers: int = 1,
+                 num_epochs: int | None = None, transform: Callable[[dict], dict] | None = None,
+                 process_index: int = 0, process_count: int = 1):
         if prefetch < 1:
             raise ValueError(f"prefetch must be >= 1, got {prefetch}")
         if num_workers < 1:
             raise ValueError(f"num_workers must be >= 1, got {num_workers}")
+        rows = process_rows(batch_size, process_index, process_count)
         self._plan = batch_plan(len(dataset), batch_size=batch_size, seed=seed, shuffle=shuffle,
-                                drop_last=drop_last, start_step=start_step, num_epochs=num_epochs)
+                                drop_last=drop_last, pad=pad, start_step=start_step, num_epochs=num_epochs)
         next_plan = next(self._plan, None)  # validates the arguments here, in the caller's thread
         self.step = int(start_step)
         self._queue: queue.Queue = queue.Queue(maxsize=int(prefetch))
@@ -144,7 +183,7 @@ class BatchIterator:
         # garbage-collected, and __del__ stops the thread.
         self._thread = threading.Thread(
             target=_produce,
-            args=(dataset, next_plan, self._plan, self._queue, self._stop, int(num_workers)),
+            args=(dataset, next_plan, self._plan, rows, transform, self._queue, self._stop, int(num_workers)),
             name="batch_iterator",
             daemon=True,
         )
@@ -193,23 +232,29 @@ class BatchIterator:
 
 
 def batch_iterator(dataset, *, batch_size: int, seed: int, shuffle: bool = True, drop_last: bool = True,
-                   prefetch: int = 2, start_step: int = 0, num_workers: int = 1,
-                   num_epochs: int | None = None) -> BatchIterator:
+                   pad: bool = False, prefetch: int = 2, start_step: int = 0, num_workers: int = 1,
+                   num_epochs: int | None = None, transform: Callable[[dict], dict] | None = None,
+                   process_index: int = 0, process_count: int = 1) -> BatchIterator:
     """Seeded batches of ``dataset`` (anything with ``__len__`` and ``__getitem__(i) -> dict``).
 
     Args:
         dataset: samples as dicts of arrays / metadata.
-        batch_size: B.
+        batch_size: B, the global batch.
         seed: shuffling seed; epoch ``e`` uses ``default_rng([seed, e])``.
         shuffle: permute each epoch (else index order).
         drop_last: drop the last incomplete batch of each epoch.
+        pad: fill the last incomplete batch up to B (needs ``drop_last=False``; module doc).
         prefetch: queue size (batches prepared ahead).
         start_step: global step to resume at (see the module docstring).
         num_workers: threads loading the samples of one batch.
         num_epochs: stop after this many epochs (None: forever).
+        transform: ``sample -> sample``, applied to each sample after loading, in the workers.
+        process_index, process_count: load only this process's rows (module doc).
 
     Returns:
-        A :class:`BatchIterator` (close it, or use ``with``).
+        A :class:`BatchIterator` (close it, or use ``with``) of collated batches ``[B/P, ...]``,
+        each with ``weight [B/P]`` float32.
     """
-    return BatchIterator(dataset, batch_size=batch_size, seed=seed, shuffle=shuffle, drop_last=drop_last,
-                         prefetch=prefetch, start_step=start_step, num_workers=num_workers, num_epochs=num_epochs)
+    return BatchIterator(dataset, batch_size=batch_size, seed=seed, shuffle=shuffle, drop_last=drop_last, pad=pad,
+                         prefetch=prefetch, start_step=start_step, num_workers=num_workers, num_epochs=num_epochs,
+                         transform=transform, process_index=process_index, process_count=process_count)

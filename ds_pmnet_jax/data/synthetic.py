@@ -26,7 +26,6 @@ import argparse
 import dataclasses
 import json
 import pathlib
-import shutil
 import sys
 import time
 from dataclasses import dataclass
@@ -860,27 +859,21 @@ def make_dataset(out_root, num_scenes: int, seed: int = 0, config: SceneConfig |
     if root.exists() and (not root.is_dir() or any(root.iterdir())):
         raise ValueError(f"{root}: exists and is not an empty folder; synthetic scenes are written into a new or "
                          "empty folder (remove it, or choose another)")
-    partial = root.with_name(f".{root.name}.partial")
-    if partial.exists():
-        shutil.rmtree(partial)  # left by a run that was stopped
-    partial.mkdir(parents=True)
     indices = range(int(num_scenes))
     if progress:
         from tqdm import tqdm  # only the CLI needs it
 
         indices = tqdm(indices, desc="synthetic scenes", unit="scene")
     dirs, seeds = [], []
-    for k in indices:
-        seeds.append(scene_seed(seed, k))
-        scene = make_scene(dataclasses.replace(config, seed=seeds[-1]))
-        dirs.append(write_scene(scene, partial / f"scene_{k:04d}").name)
-    (partial / "scene_list.txt").write_text("".join(f"{d}\n" for d in dirs))
-    meta = {"seed": int(seed), "num_scenes": int(num_scenes), "config": dataclasses.asdict(config),
-            "scene_seeds": seeds}
-    (partial / "synthetic_config.json").write_text(json.dumps(meta, indent=1) + "\n")
-    if root.exists():
-        root.rmdir()
-    partial.rename(root)
+    with io.staged_folder(root) as staged:
+        for k in indices:
+            seeds.append(scene_seed(seed, k))
+            scene = make_scene(dataclasses.replace(config, seed=seeds[-1]))
+            dirs.append(write_scene(scene, staged / f"scene_{k:04d}").name)
+        (staged / "scene_list.txt").write_text("".join(f"{d}\n" for d in dirs))
+        meta = {"seed": int(seed), "num_scenes": int(num_scenes), "config": dataclasses.asdict(config),
+                "scene_seeds": seeds}
+        (staged / "synthetic_config.json").write_text(json.dumps(meta, indent=1) + "\n")
     return [root / d for d in dirs]
 
 

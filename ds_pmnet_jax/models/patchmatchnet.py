@@ -47,6 +47,7 @@ import numpy as np
 
 from ds_pmnet_jax import costs, geometry, samplers
 from ds_pmnet_jax.layers import Conv3dBnReLU, ConvBnReLU, ConvTranspose2d, batch_norm, conv
+from ds_pmnet_jax.models.inputs import placeholder_inputs
 from ds_pmnet_jax.modules.features import FeaturePyramid
 
 STAGES = (3, 2, 1)  # coarse to fine; stage s is at 1 / 2**s of the input
@@ -653,14 +654,10 @@ def _flax_axes(leaf: str, ndim: int) -> tuple[int, ...]:
 
 def _abstract_variables(config: PatchmatchNetConfig) -> dict:
     """Shapes of the Flax variables (no computation; parameter shapes do not depend on the input)."""
-    views, size = 2, 16
+    size = 16
     model = PatchmatchNet(config)
-    images = jnp.zeros((1, views, size, size, 3), jnp.float32)
-    K = jnp.broadcast_to(jnp.eye(3, dtype=jnp.float32), (1, views, 3, 3))
-    E = jnp.broadcast_to(jnp.eye(4, dtype=jnp.float32), (1, views, 4, 4))
     rng = jnp.zeros((1, config.num_init, size // 8, size // 8), jnp.float32)
-    depth_range = jnp.asarray([[1.0, 2.0]], jnp.float32)
-    return jax.eval_shape(lambda: model.init(jax.random.key(0), images, K, E, depth_range, rand_init=rng))
+    return jax.eval_shape(lambda: model.init(jax.random.key(0), *placeholder_inputs(1, 2, size, size), rand_init=rng))
 
 
 def _torch_entries(config: PatchmatchNetConfig) -> dict[str, tuple]:
