@@ -505,7 +505,8 @@ def record_differences(reader: SceneReader, out_dir, view_id: int, made_by: dict
     the scene's inputs now.
 
     Returns:
-      None when the view has no record (outputs of an interrupted write or an older version);
+      None when the view has no readable record (outputs of an interrupted write, an older
+      version, or a record damaged since);
       ``[]`` when the record matches; else one line per difference, naming the setting (dotted,
       e.g. ``model.propagation``) with its value then and now, or the input file that changed.
     """
@@ -516,8 +517,8 @@ def record_differences(reader: SceneReader, out_dir, view_id: int, made_by: dict
         record = json.loads(path.read_text())
         then, inputs = config_lib.flatten(record["settings"]), dict(record["inputs"])
         listed = record["listed_sources"]
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        return [f"{path}: an unreadable record ({type(e).__name__}: {e})"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None  # damaged by another program or a disk: like no record, the view is computed again
     now = config_lib.flatten(json.loads(json.dumps(made_by)))
     diffs = [f"{k}: {then.get(k, '(absent)')!r} then, {now.get(k, '(absent)')!r} now"
              for k in sorted(set(then) | set(now)) if then.get(k) != now.get(k)]

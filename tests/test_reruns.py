@@ -352,17 +352,20 @@ def test_outputs_made_otherwise_stop_a_rerun_before_anything_runs_and_overwrite_
 
 
 def test_a_view_without_its_record_is_computed_again(tmp_path, fake_predictor):
-    """Outputs whose record is missing (stopped after the maps, or an older version) are not
-    trusted: the view runs again and gets one."""
+    """Outputs whose record is missing (stopped after the maps, or an older version) or damaged
+    are not trusted: the view runs again and gets one."""
     a, scene_a = _scene(tmp_path / "data" / "scene_a", 1)
     out = tmp_path / "out"
     evaluate.run(CFG, WEIGHTS, [a], out, progress=False, log=lambda m: None)
     (out / "scene_a" / "made_by" / "00000001.json").unlink()
+    whole = (out / "scene_a" / "made_by" / "00000002.json").read_text()
+    (out / "scene_a" / "made_by" / "00000002.json").write_text(whole[: len(whole) // 2])  # damaged since
     logs = []
     result = evaluate.run(CFG, WEIGHTS, [a], out, progress=False, log=logs.append)
     report = result["results"]["scene_a"]["report"]
-    assert report.inferred == [1] and sorted(report.skipped) == [0, 2]
+    assert report.inferred == [1, 2] and report.skipped == [0]
     assert (out / "scene_a" / "made_by" / "00000001.json").is_file()
+    assert (out / "scene_a" / "made_by" / "00000002.json").read_text() == whole
     np.testing.assert_allclose(result["rows"][0]["mae"], _reference(scene_a)["mae"], rtol=1e-12)
 
 
