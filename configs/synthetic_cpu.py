@@ -7,13 +7,11 @@ Validation (of the initial parameters too), pictures and a checkpoint every 40 s
 
 **[CPU recipe, not the paper's]** Adam at 1e-3 for every parameter, the matcher included, x0.2
 at epochs 8 and 11. The DTU recipe (configs/dtu.py: matcher at 1e-5, x0.2 at epochs 5, 9, 13)
-assumes ~100k steps; squeezed into a few hundred it freezes the matcher: with it, a 320-step
-run (full) and one stopped at step 260 (fixed + uniform) moved the held-out MAE by only 9 % and
-3 %, and the pixels within 1 % of depth went down.
+assumes ~100k steps; squeezed into a few hundred it freezes the matcher (the runs that showed
+it are in the README's "Training" section).
 
-Budget: on the 2-core development CPU a step (128 x 160, 3 views, batch 2, the full model)
-takes about 3.3 s with the machine otherwise idle, and the first step (compilation) ~40 s;
-the whole run took 16.6 min (plane flow + uniform, the same cost) with the machine to itself.
+Budget: sized for a 2-core CPU (the README's "Training" section gives the measured step and
+run times).
 For a shorter run use fewer scenes (``data.synthetic.num_train_scenes``) or a hard step budget
 (``train.num_steps``; the decays stay at their epochs).
 

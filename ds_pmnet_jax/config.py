@@ -4,9 +4,16 @@ A config file is a Python file with a ``get_config()`` that returns a (nested) f
 dataclass. Frozen dataclasses are hashable, so a model config can be a static argument of a
 jitted function, and every number is a visible, typed config value.
 
-Command-line overrides use dotted paths, e.g. ``model.m0=32`` or ``model.eps=(2.0, 2.0, 1.0)``;
-values are parsed with ``ast.literal_eval`` (a bare word stays a string) and checked against
-the type of the value they replace.
+Command-line overrides use dotted paths, e.g. ``model.m0=32`` or
+``model.perturbation_range=(0.0, 2.0, 2.0, 1.0)``; values are parsed with ``ast.literal_eval`` (a
+bare word stays a string) and checked against the type of the value they replace.
+
+Renamed fields: a config class lists the fields it renamed as a class variable ``RENAMED:
+ClassVar[dict] = {"old_name": "new_name"}``. Saved configs (``config.json``, ``model_config.json``,
+the ``settings`` of evaluate's per-view records) and command-line overrides may still use an old
+name: :func:`from_dict` and the overrides read it as the new one (giving both is an error), and
+:func:`upgrade` renames the keys of a saved :func:`to_dict` tree before it is compared with a
+current one.
 """
 
 from __future__ import annotations
@@ -98,7 +105,7 @@ def _rebuild(node: Any, tree: dict, trail: str) -> Any:
         raise ValueError(f"override {item!r}: {trail or 'config'} is not a config section")
     fields = {f.name for f in dataclasses.fields(node)}
     changes = {}
-    for name, sub in tree.items():
+    for name, sub in _current_names(type(node), tree, where=f"overrides of {trail or 'config'}").items():
         here = f"{trail}.{name}" if trail else name
         if name not in fields:
             item = sub[0] if isinstance(sub, tuple) else next(iter(_leaves(sub)))
@@ -141,8 +148,79 @@ def flatten(tree: Any, prefix: str = "") -> dict:
     return out
 
 
+def renamed_fields(cls: type) -> dict[str, str]:
+    """``{old_name: new_name}`` of the fields ``cls`` renamed (its ``RENAMED`` class variable)."""
+    renamed = dict(getattr(cls, "RENAMED", None) or {})
+    clash = set(renamed) & {f.name for f in dataclasses.fields(cls)}
+    if clash:
+        raise TypeError(f"{cls.__name__}.RENAMED: {sorted(clash)} are current field names too")
+    return renamed
+
+
+def _current_names(cls: type, data: dict, where: str | None = None) -> dict:
+    """``data`` with the old field names of ``cls`` (:func:`renamed_fields`) replaced by the new
+    ones, in place of the old keys. Raises ``ValueError`` when an old and its new name are both there."""
+    renamed = renamed_fields(cls)
+    for old, new in renamed.items():
+        if old in data and new in data:
+            raise ValueError(f"{where or cls.__name__}: both {old!r} and {new!r} are given; {old!r} is the old "
+                             f"name of {new!r}, give {new!r} only")
+    return {renamed.get(k, k): v for k, v in data.items()}
+
+
+def _rename_sections(tree: Any, rename) -> Any:
+    """``tree`` with ``rename(cls, section)`` applied to each dict tagged with the ``__class__``
+    of a dataclass ``cls`` (innermost first); sections of a class that no longer imports are
+    left as they are. The input is unchanged."""
+    if isinstance(tree, list):
+        return [_rename_sections(v, rename) for v in tree]
+    if not isinstance(tree, dict):
+        return tree
+    out = {k: _rename_sections(v, rename) for k, v in tree.items()}
+    name = out.get("__class__")
+    if isinstance(name, str):
+        try:
+            cls = _resolve_class(name)
+        except (ImportError, AttributeError, ValueError):
+            return out
+        if dataclasses.is_dataclass(cls):
+            out = rename(cls, out)
+    return out
+
+
+def upgrade(tree: Any) -> Any:
+    """A saved :func:`to_dict` tree (or a dict holding some, like evaluate's per-view
+    ``settings``) with the current field names: in each section tagged with a ``__class__``, the
+    old names of that class's renamed fields become the new ones (:func:`renamed_fields`), so the
+    tree compares equal, key by key, with a current :func:`to_dict` of the same values. The input
+    is unchanged.
+
+    Raises:
+      ValueError: a section holds an old name and its new name both.
+    """
+    return _rename_sections(tree, _current_names)
+
+
+def _first_names(cls: type, section: dict) -> dict:
+    first: dict[str, str] = {}
+    for old, new in renamed_fields(cls).items():
+        first.setdefault(new, old)
+    return {first.get(k, k): v for k, v in section.items()}
+
+
+def original_names(tree: Any) -> Any:
+    """A :func:`to_dict` tree with each renamed field under its old name (the first listed in
+    ``RENAMED``): the inverse of :func:`upgrade`, for digests of a config that must not change
+    when a field is renamed (``evaluate.results_fingerprint``)."""
+    return _rename_sections(tree, _first_names)
+
+
 def from_dict(cls: type, data: dict) -> Any:
-    """Rebuild a dataclass of type ``cls`` from :func:`to_dict` output (lists become tuples)."""
+    """Rebuild a dataclass of type ``cls`` from :func:`to_dict` output (lists become tuples).
+
+    An old name of a renamed field (:func:`renamed_fields`) is read as the new one.
+    """
+    data = _current_names(cls, data)
     kwargs = {}
     for f in dataclasses.fields(cls):
         if f.name not in data:

@@ -38,7 +38,7 @@ def groupwise_correlation_cf(ref: jax.Array, warped: jax.Array, groups: int) -> 
 
     ``ref [B, H, W, C]`` (broadcast over D), ``warped [B, D, H, W, C]``. The per-group means are
     written as sums of channel planes, so XLA:CPU fuses them with the bilinear warp that makes
-    ``warped`` and never stores it: 2x faster than the channels-last form at 16 x 600 x 800 x 8.
+    ``warped`` and never stores it, which makes it faster than the channels-last form.
     """
     channels = warped.shape[-1]
     if channels % groups:
@@ -64,9 +64,9 @@ def intra_view_correlation(features: jax.Array, radius: int) -> jax.Array:
       ``[B, H, W, (2R+1)^2]``; channel ``(dy + R) * (2R + 1) + (dx + R)``.
 
     Evaluated, it runs channels first, one window row per scan step with each channel a plane,
-    which XLA:CPU fuses into one loop per row (3x to 4x faster at DS-PMNet's sizes than a slice
-    and a reduction per offset). Differentiated, it is the per-offset form: the fused form's own
-    derivative takes far longer to compile (16.9 s against 0.8 s at ``[2, 16, 20, 64]``).
+    which XLA:CPU fuses into one loop per row (faster at DS-PMNet's sizes than a slice and a
+    reduction per offset). Differentiated, it is the per-offset form: the fused form's own
+    derivative takes far longer to compile.
     """
     batch, height, width, channels = features.shape
     r = radius

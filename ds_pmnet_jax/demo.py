@@ -18,6 +18,7 @@ import functools
 import pathlib
 import sys
 import time
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -38,9 +39,11 @@ class DemoConfig:
     m0: int = 48               # stratified initial hypotheses
     iterations: int = 6        # propagation + perturbation rounds after the initialisation
     m2: int = 8                # perturbation hypotheses per round
-    eps: float = 2.0           # perturbation range mu +- eps * sigma_t
+    perturbation_range: float = 2.0  # eps of the perturbation range mu +- eps * sigma_t
     ring_dilations: tuple = (1, 3, 6)
     window: int = 7            # ZNCC window (odd)
+
+    RENAMED: ClassVar[dict] = {"eps": "perturbation_range"}  # old names, still accepted as flags
 
 
 def _box_mean(x: jax.Array, window: int) -> jax.Array:
@@ -103,7 +106,7 @@ def patchmatch(key: jax.Array, ref, src, K, E, depth_range, config: DemoConfig):
         hyps = jnp.concatenate([
             t[:, None],
             samplers.flow_gather(t, offsets),
-            samplers.laplace_perturbation(t, sigma, config.eps, config.m2),
+            samplers.laplace_perturbation(t, sigma, config.perturbation_range, config.m2),
         ], axis=1)
         t = best(hyps)
         sigma = sigma * 0.5
@@ -159,9 +162,11 @@ def run(config: DemoConfig, out_dir: str | pathlib.Path | None = None, *, log=pr
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", default="outputs/demo", help="output folder (default: outputs/demo)")
+    old_names = {new: old for old, new in DemoConfig.RENAMED.items()}
     for field in dataclasses.fields(DemoConfig):
         if field.type in ("int", "float", int, float):
-            parser.add_argument(f"--{field.name.replace('_', '-')}", type=type(field.default), default=field.default)
+            flags = [f"--{name.replace('_', '-')}" for name in (field.name, old_names.get(field.name)) if name]
+            parser.add_argument(*flags, dest=field.name, type=type(field.default), default=field.default)
     args = parser.parse_args(argv)
     values = {f.name: getattr(args, f.name) for f in dataclasses.fields(DemoConfig) if hasattr(args, f.name)}
     run(DemoConfig(**values), args.out)

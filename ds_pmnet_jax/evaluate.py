@@ -159,7 +159,8 @@ def results_fingerprint(cfg: EvalConfig, variables, weights: str | None = None) 
     weights (``weights``: their :func:`ds_pmnet_jax.inference.weights_digest`, computed when
     None). Two runs with equal fingerprints make comparable rows, so a summary may hold rows of both.
     """
-    conf = config_lib.to_dict(cfg)
+    # Renamed fields keep their first name here, so a rename leaves the fingerprints of earlier rows valid.
+    conf = config_lib.original_names(config_lib.to_dict(cfg))
     for name in _ROW_NEUTRAL_FIELDS:
         conf.pop(name)
     digest = hashlib.sha256(json.dumps(conf, sort_keys=True, default=repr).encode())
@@ -184,7 +185,8 @@ def maps_settings(cfg: EvalConfig, weights: str) -> dict:
     return json.loads(json.dumps(settings))
 
 
-def _check_outputs_current(cfg: EvalConfig, scene_dirs, out: pathlib.Path, made_by: dict) -> None:
+def _check_outputs_current(cfg: EvalConfig, scene_dirs, out: pathlib.Path, made_by: dict,
+                           digests: dict | None = None) -> None:
     """Raise ``ValueError`` when a scene's folder in ``out`` holds views that ``made_by`` would
     not make as they are (other settings, weights or input files): resuming would pass them off
     as this run's. Nothing is computed or written before this check."""
@@ -193,7 +195,7 @@ def _check_outputs_current(cfg: EvalConfig, scene_dirs, out: pathlib.Path, made_
         if not (out / scene_dir.name).is_dir():
             continue
         try:
-            reader = _reader(cfg, scene_dir)
+            reader = _reader(cfg, scene_dir, digests)
         except ValueError:
             continue  # reported with the scene's other errors when the run reaches it
         found = inference.outputs_made_otherwise(reader, out / scene_dir.name, made_by)
@@ -213,10 +215,10 @@ def _view_list(vids: list[int]) -> str:
     return f"view {shown}" if len(vids) == 1 else f"views {shown}{', ...' if len(vids) > 6 else ''}"
 
 
-def _reader(cfg: EvalConfig, scene_dir) -> inference.SceneReader:
+def _reader(cfg: EvalConfig, scene_dir, digests: dict | None = None) -> inference.SceneReader:
     return inference.SceneReader(scene_dir, num_views=cfg.num_views, height=cfg.height, width=cfg.width,
                                  cams_dir=cfg.cams_dir, images_dir=cfg.images_dir, num_depth=cfg.num_depth,
-                                 views=cfg.views, depth_line=cfg.depth_line)
+                                 views=cfg.views, depth_line=cfg.depth_line, digests=digests)
 
 
 def _read_outputs(out_dir: pathlib.Path, view_ids, use_mask: bool, report: inference.SceneReport):
@@ -277,7 +279,7 @@ def _depth_metrics(cfg: EvalConfig, reader: inference.SceneReader, out_dir: path
 
 def evaluate_scene(cfg: EvalConfig, predict: inference.Predictor, variables, scene_dir, out_dir, *,
                    key: jax.Array, progress: bool = True, log=print, fingerprint: str | None = None,
-                   made_by: dict | None = None) -> dict:
+                   made_by: dict | None = None, digests: dict | None = None) -> dict:
     """Inference, fusion and metrics of one scene (see the module docstring).
 
     Args:
@@ -285,6 +287,7 @@ def evaluate_scene(cfg: EvalConfig, predict: inference.Predictor, variables, sce
         with the summary row (computed here when None).
       made_by: :func:`maps_settings` of ``(cfg, variables)``, recorded per view (computed here
         when None).
+      digests: the run's file-digest memo (``inference.SceneReader``), or None for a new one.
 
     Returns:
       ``{"row": summary row, "report": SceneReport, "cloud": FusedCloud or None,
@@ -294,7 +297,7 @@ def evaluate_scene(cfg: EvalConfig, predict: inference.Predictor, variables, sce
       ValueError: the scene folder or its ``pair.txt`` is unusable.
     """
     out_dir = pathlib.Path(out_dir)
-    reader = _reader(cfg, scene_dir)
+    reader = _reader(cfg, scene_dir, digests)
     draws = torch_rng.OfficialEvalDraws(cfg.draw_seed, cfg.draw_offset) if cfg.draws == "official_eval" else None
     if made_by is None:
         made_by = maps_settings(cfg, inference.weights_digest(variables))
@@ -454,8 +457,9 @@ def run(cfg: EvalConfig, variables, scene_dirs, out, *, progress: bool = True, l
     out = pathlib.Path(out)
     weights = inference.weights_digest(variables)
     made_by = maps_settings(cfg, weights)
+    digests: dict = {}  # each input file hashed once in this run (SceneReader)
     if cfg.skip_existing:
-        _check_outputs_current(cfg, scene_dirs, out, made_by)
+        _check_outputs_current(cfg, scene_dirs, out, made_by, digests)
     out.mkdir(parents=True, exist_ok=True)
     config_lib.save_json(cfg, out / "eval_config.json")
     fingerprint = results_fingerprint(cfg, variables, weights)
@@ -465,7 +469,8 @@ def run(cfg: EvalConfig, variables, scene_dirs, out, *, progress: bool = True, l
     for scene_dir in scene_dirs:
         try:
             result = evaluate_scene(cfg, predict, variables, scene_dir, out / scene_dir.name, key=key,
-                                    progress=progress, log=log, fingerprint=fingerprint, made_by=made_by)
+                                    progress=progress, log=log, fingerprint=fingerprint, made_by=made_by,
+                                    digests=digests)
         except ValueError as e:
             errors.append((str(scene_dir), str(e)))
             log(f"{scene_dir.name}: FAILED ({e})")

@@ -14,7 +14,7 @@ counts are global optimiser steps; depth thresholds are in the dataset's depth u
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, ClassVar
 
 from ds_pmnet_jax.models.ds_pmnet import DSPMNetConfig
 
@@ -163,7 +163,8 @@ class OptimConfig:
       epochs: the schedule's length in epochs (and the run's, unless ``train.num_steps`` is set).
       decay_epochs, decay_factor: both rates are multiplied by ``decay_factor`` at the start of
         each listed epoch (0-based: 5 means after five full epochs).
-      b1, b2, eps: Adam's moment decays and epsilon.
+      b1, b2, adam_eps: Adam's moment decays and epsilon (``adam_eps`` was called ``eps``
+        before, see ``RENAMED``).
       clip_global_norm: clip the gradient to this global norm first (0 = no clipping).
     """
 
@@ -176,8 +177,11 @@ class OptimConfig:
     decay_factor: float = 0.2
     b1: float = 0.9
     b2: float = 0.999
-    eps: float = 1e-8
+    adam_eps: float = 1e-8
     clip_global_norm: float = 0.0
+
+    # Old field names still read from saved configs and overrides (ds_pmnet_jax.config).
+    RENAMED: ClassVar[dict] = {"eps": "adam_eps"}
 
     def __post_init__(self):
         if self.batch_size < 1:

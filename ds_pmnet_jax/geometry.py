@@ -204,8 +204,8 @@ def bilinear_sample(
     wy0 = 1.0 - wy1
     x0i = x0.astype(np.int32)
     y0i = y0.astype(np.int32)
-    # Gathering whole channel rows of the flattened image by one clipped index: on XLA:CPU
-    # about 10 % faster than indexing [row, col] (a warp at 16 x 600 x 800 x 8).
+    # Gathering whole channel rows of the flattened image by one clipped index: a gather on
+    # one axis, which XLA:CPU runs faster than indexing [row, col].
     flat = image.reshape((height * width,) + image.shape[2:])
     out = 0.0
     for dy, wy in ((0, wy0), (1, wy1)):

@@ -230,6 +230,9 @@ class SceneReader:
       cams_dir, images_dir, num_depth, half_pixel, depth_line: as for TestFolderDataset
         (``depth_line``: the two-number cam depth line's reading, ``"auto"``, ``"min_max"`` or
         ``"min_interval"``).
+      digests: a ``{(path, mtime, size): SHA-256}`` memo to share with the other readers of one
+        run (the pre-run check of ``made_by`` records and the run itself), so each input file is
+        hashed once; a new one when None.
 
     Raises:
       ValueError: no such folder, an unreadable ``pair.txt`` (the whole scene is unusable), or an
@@ -238,7 +241,8 @@ class SceneReader:
 
     def __init__(self, scene_dir, *, num_views: int, height: int | None = None, width: int | None = None,
                  cams_dir: str = "cams", images_dir: str = "images", num_depth: int = 192,
-                 half_pixel: bool = False, multiple: int = 8, views=None, depth_line: str = "auto"):
+                 half_pixel: bool = False, multiple: int = 8, views=None, depth_line: str = "auto",
+                 digests: dict | None = None):
         self.depth_line = io.check_depth_line(depth_line)
         self.scene_dir = pathlib.Path(scene_dir)
         if not self.scene_dir.is_dir():
@@ -263,11 +267,22 @@ class SceneReader:
             wanted = set(int(v) for v in views)
             self._refs = [int(ref) for ref, _ in self.pairs if int(ref) in wanted]
         self._bad: dict[int, ViewError] = {}  # views found unusable in this run, with the reason
+        # A source file feeds up to num_views views' records, and a rerun checks those records
+        # before it records again: one hash per file and run.
+        self._digests = {} if digests is None else digests
 
     @property
     def view_ids(self) -> list[int]:
         """Reference view ids in pair.txt order (only those of ``views`` when it was given)."""
         return list(self._refs) if self._refs is not None else [int(ref) for ref, _ in self.pairs]
+
+    def file_digest(self, path: pathlib.Path) -> str:
+        """SHA-256 (hex) of a file of the scene, hashed once per run while it is unchanged."""
+        stat = path.stat()
+        key = (str(path), stat.st_mtime_ns, stat.st_size)
+        if key not in self._digests:
+            self._digests[key] = hashlib.sha256(path.read_bytes()).hexdigest()
+        return self._digests[key]
 
     def image_path(self, vid: int) -> pathlib.Path:
         folder = self.scene_dir / self.images_dir
@@ -339,28 +354,28 @@ class SceneReader:
         not given). Raises ``ViewError`` naming the file when it is unreadable, has more than one
         channel, or differs in size from the image.
         """
-        path = self.gt_path(ref_id)
-        if not path.is_file():
-            return None
-        image_shape = self._image_shape(ref_id, image_shape)
-        depth = _guard(path, io.read_pfm, path)
-        if depth.shape != image_shape:
-            raise ViewError(path, f"GT depth is {depth.shape}, the image is {image_shape} (one channel expected)")
-        return layouts.clean_depth(self._prepare(image_shape, ref_id)(depth))
+        depth = self._reference_map(self.gt_path(ref_id), ref_id, image_shape, io.read_pfm,
+                                    "GT depth", " (one channel expected)")
+        return None if depth is None else layouts.clean_depth(depth)
 
     def object_mask(self, ref_id: int, image_shape: tuple[int, int] | None = None) -> np.ndarray | None:
         """The reference's ``masks/`` object mask (``> 127`` is object) at the network's size,
         ``[H, W]`` bool, or None without one. Raises ``ViewError`` like :meth:`depth_gt`."""
-        path = self.mask_path(ref_id)
+        mask = self._reference_map(self.mask_path(ref_id), ref_id, image_shape, layouts.read_mask_png, "mask")
+        return None if mask is None else np.asarray(mask, bool)
+
+    def _reference_map(self, path: pathlib.Path, ref_id: int, image_shape, read, what: str, hint: str = ""):
+        """``read(path)`` brought to the network's size as the reference image is (None without
+        the file); a size other than the stored image's is a ``ViewError`` naming the file."""
         if not path.is_file():
             return None
         image_shape = self._image_shape(ref_id, image_shape)
-        mask = _guard(path, layouts.read_mask_png, path)
-        if mask.shape != image_shape:
-            raise ViewError(path, f"mask is {mask.shape}, the image is {image_shape}")
-        return np.asarray(self._prepare(image_shape, ref_id)(mask), bool)
+        value = _guard(path, read, path)
+        if value.shape != image_shape:
+            raise ViewError(path, f"{what} is {value.shape}, the image is {image_shape}{hint}")
+        return self._prepare(image_shape, ref_id)(value)
 
-    def select_sources(self, ref_id: int, notes: list[str] | None = None) -> list[int]:
+    def usable_sources(self, ref_id: int, notes: list[str] | None = None) -> list[int]:
         """The first ``num_views - 1`` usable pair.txt sources of ``ref_id`` (unusable ones are
         skipped and noted; too few usable ones repeat cyclically, best first)."""
         need = self.num_views - 1
@@ -391,7 +406,7 @@ class SceneReader:
         ``depth_gt`` is all 0 and ``mask`` all False). Raises ``ViewError`` for an unusable view.
         """
         ref = self._view(ref_id)
-        view_ids = [ref_id] + self.select_sources(ref_id, notes)
+        view_ids = [ref_id] + self.usable_sources(ref_id, notes)
         views = [ref] + [self._view(v) for v in view_ids[1:]]
         K = np.stack([v.K for v in views]).astype(np.float64)
         E = np.stack([v.E for v in views]).astype(np.float64)
@@ -482,10 +497,6 @@ def weights_digest(variables) -> str:
     return digest.hexdigest()
 
 
-def _file_digest(path: pathlib.Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
 def _record(reader: SceneReader, sample: dict, made_by: dict) -> dict:
     """What :func:`record_differences` checks a rerun against: the settings, the pair.txt sources
     listed for the view, the views read, and the SHA-256 of each file read (relative to the scene)."""
@@ -497,7 +508,7 @@ def _record(reader: SceneReader, sample: dict, made_by: dict) -> dict:
         files.append(reader.mask_path(ref))
     return {"settings": json.loads(json.dumps(made_by)), "listed_sources": reader.sources.get(ref, []),
             "view_ids": [int(v) for v in sample["view_ids"]],
-            "inputs": {f.relative_to(reader.scene_dir).as_posix(): _file_digest(f) for f in dict.fromkeys(files)}}
+            "inputs": {f.relative_to(reader.scene_dir).as_posix(): reader.file_digest(f) for f in dict.fromkeys(files)}}
 
 
 def record_differences(reader: SceneReader, out_dir, view_id: int, made_by: dict) -> list[str] | None:
@@ -515,7 +526,8 @@ def record_differences(reader: SceneReader, out_dir, view_id: int, made_by: dict
         return None
     try:
         record = json.loads(path.read_text())
-        then, inputs = config_lib.flatten(record["settings"]), dict(record["inputs"])
+        # Settings recorded before a config field was renamed compare under the current names.
+        then, inputs = config_lib.flatten(config_lib.upgrade(record["settings"])), dict(record["inputs"])
         listed = record["listed_sources"]
     except (OSError, ValueError, KeyError, TypeError):
         return None  # damaged by another program or a disk: like no record, the view is computed again
@@ -528,7 +540,7 @@ def record_differences(reader: SceneReader, out_dir, view_id: int, made_by: dict
         file = reader.scene_dir / rel
         if not file.is_file():
             diffs.append(f"{rel}: read then, gone now")
-        elif _file_digest(file) != digest:
+        elif reader.file_digest(file) != digest:
             diffs.append(f"{rel}: changed since")
     return diffs
 

@@ -67,7 +67,7 @@ class Conv3d(nn.Module):
     With stride and dilation 1 along D and "same" depth padding (``kD // 2``, odd ``kD``), the
     depth taps are folded into the channels and the work is one 2D convolution over
     ``[B * D, H, W, kD * C_in]``; a 1x1x1 kernel (stride 1, no padding) is a matrix product
-    over the channels. It is exactly the same function, and on XLA:CPU it is 5-8x
+    over the channels. It is exactly the same function, and on XLA:CPU it is much
     faster than a native 3D convolution, forward and backward. ``depth_block = b > 1`` makes
     one 2D convolution compute ``b`` depth planes at once (:func:`_depth_folded_conv3d`; ``b``
     is cut down to a divisor of D): the same function again, faster for inference with few
@@ -126,7 +126,7 @@ def _depth_folded_conv3d(x: jax.Array, kernel: jax.Array, strides_hw, padding_hw
     ``[kH, kW, (b + kD - 1) C_in, b C_out]`` matrix: a 2D convolution over ``[B D / b, H, W,
     (b + kD - 1) C_in]``. ``b = 1`` is the plain fold (``kD C_in`` channels). A larger ``b``
     does ``(b + kD - 1) / kD`` times the arithmetic, but with few channels the wider GEMM runs
-    faster than that costs (DS-PMNet's regulariser at 800x600: see ``Regulariser``).
+    faster than that costs (DS-PMNet's regulariser at inference: see ``Regulariser``).
     """
     kd, kh, kw, cin, cout = kernel.shape
     batch, depth, h, w, _ = x.shape
@@ -326,7 +326,8 @@ class PointwiseConv3dBnReLU(nn.Module):
     [1, 1, 1, C_in, features]``, ``bn/scale``, ``bn/bias``, ``bn/mean``, ``bn/var``), so the two
     are interchangeable in a checkpoint. The channel mixing and the BatchNorm are written per
     channel plane; with few channels XLA:CPU fuses both layers of a stack of these, and what
-    follows, into one loop: 4x faster than 1x1x1 convolutions over channels-last volumes.
+    follows, into one loop that stores no volume between them, which makes it faster than
+    1x1x1 convolutions over channels-last volumes.
     """
 
     features: int

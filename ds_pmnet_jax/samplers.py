@@ -212,10 +212,10 @@ def mixture_nll(z: jax.Array, alpha: jax.Array, sigma: jax.Array, loc: jax.Array
 
 def laplace_cdf(z: jax.Array, sigma: jax.Array, loc: jax.Array = 0.0) -> jax.Array:
     """CDF of one Laplace component with sigma ``sigma`` (scale ``sigma / sqrt(2)``)."""
-    u = _SQRT2 * (z - loc) / sigma
+    x = _SQRT2 * (z - loc) / sigma
     # Both branches are written with exp of a non-positive argument, so neither overflows.
-    half_tail = 0.5 * jnp.exp(-jnp.abs(u))
-    return jnp.where(u < 0, half_tail, 1.0 - half_tail)
+    half_tail = 0.5 * jnp.exp(-jnp.abs(x))
+    return jnp.where(x < 0, half_tail, 1.0 - half_tail)
 
 
 def mixture_cdf(z: jax.Array, alpha: jax.Array, sigma: jax.Array, loc: jax.Array = 0.0) -> jax.Array:
@@ -266,36 +266,36 @@ def visibility(alpha: jax.Array, sigma: jax.Array, radius: float = 1.0, *, squar
 # ---------------------------------------------------------------------------------------------
 
 
-def laplace_bin_offsets(eps: float, num: int, dtype=jnp.float32) -> jax.Array:
+def laplace_bin_offsets(perturbation_range: float, num: int, dtype=jnp.float32) -> jax.Array:
     """Unit offsets ``q_j`` of the probabilistic perturbation (eq. 6), for ``sigma = 1``.
 
-    The range ``mu +- eps * sigma`` holds mass ``P~ = 1 - exp(-sqrt(2) eps)`` of a Laplace with
-    sigma 1. It is cut into ``num`` bins of equal mass with cumulative edges
-    ``P*/2 + (j/num) P~`` (``P* = 1 - P~``), and ``q_j`` is the mean of the two edges mapped
-    through the quantile ``Phi``.
+    The range ``mu +- eps * sigma`` (``eps = perturbation_range``) holds mass
+    ``P~ = 1 - exp(-sqrt(2) eps)`` of a Laplace with sigma 1. It is cut into ``num`` bins of
+    equal mass with cumulative edges ``P*/2 + (j/num) P~`` (``P* = 1 - P~``), and ``q_j`` is the
+    mean of the two edges mapped through the quantile ``Phi``.
 
     Returns:
       ``[num]`` ascending offsets in ``[-eps, eps]``, symmetric about 0.
     """
-    p_in = -math.expm1(-_SQRT2 * eps)
+    p_in = -math.expm1(-_SQRT2 * perturbation_range)
     p_out = 1.0 - p_in
     edges = p_out / 2.0 + jnp.arange(num + 1, dtype=dtype) / num * p_in
     z_edges = laplace_quantile(edges)
     return 0.5 * (z_edges[:-1] + z_edges[1:])
 
 
-def laplace_perturbation(mu: jax.Array, sigma_t: jax.Array, eps: float, num: int) -> jax.Array:
+def laplace_perturbation(mu: jax.Array, sigma_t: jax.Array, perturbation_range: float, num: int) -> jax.Array:
     """Eq. 6: uncertainty-aware hypotheses ``mu + sigma_t * q_j``, clamped to ``[0, 1]``.
 
     Args:
       mu: ``[B, H, W]`` previous estimate in t.
       sigma_t: ``[B, H, W]`` its uncertainty in t (``E[sigma2] * delta_{level-1}``).
-      eps: the range ``mu +- eps * sigma_t``; num: ``m2`` bins.
+      perturbation_range: ``eps`` of the range ``mu +- eps * sigma_t``; num: ``m2`` bins.
 
     Returns:
       ``[B, num, H, W]`` ascending in t.
     """
-    q = laplace_bin_offsets(eps, num, dtype=mu.dtype)
+    q = laplace_bin_offsets(perturbation_range, num, dtype=mu.dtype)
     return jnp.clip(mu[:, None] + sigma_t[:, None] * q[None, :, None, None], 0.0, 1.0)
 
 
@@ -304,7 +304,7 @@ def uniform_perturbation(mu: jax.Array, half_range: jax.Array, num: int) -> jax.
 
     Args:
       mu: ``[B, H, W]`` in t; half_range: scalar or ``[B, H, W]`` in t
-        (docs/design.md §6: ``eps * kappa * delta_{level-1}``).
+        (docs/design.md §6: ``perturbation_range * kappa * delta_{level-1}``).
 
     Returns:
       ``[B, num, H, W]`` with offsets ``half_range * ((2j + 1) / num - 1)``, ascending.
@@ -339,11 +339,11 @@ def sort_hypotheses(t: jax.Array) -> jax.Array:
 
     Evaluated, it is a sorting network of elementwise ``minimum``/``maximum`` on the D planes,
     which XLA:CPU fuses into a few loops; its sort of a non-minor axis is a comparison sort per
-    pixel (at 800x600 with D = 16, 0.04 s against 0.46 s). The input is stored first:
+    pixel, far slower. The input is stored first:
     otherwise XLA fuses what makes it (the propagation's gather, say) into the comparators and
     computes it many times over. Differentiated, it is ``jnp.sort`` itself (each place's
-    cotangent goes to the input that lands there): differentiating the network takes many
-    seconds to compile (18 s against 0.2 s for the gradient at D = 24).
+    cotangent goes to the input that lands there): differentiating the network takes far
+    longer to compile than ``jnp.sort``'s gradient.
     """
     t = jax.lax.optimization_barrier(t)
     planes = [t[:, i] for i in range(t.shape[1])]

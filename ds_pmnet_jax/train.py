@@ -74,7 +74,7 @@ __all__ = [
 # ---------------------------------------------------------------------------------------------
 
 
-class _First:
+class _FirstSamples:
     """The first ``n`` samples of a dataset."""
 
     def __init__(self, dataset, n: int):
@@ -243,11 +243,12 @@ def _pool_depth_metrics(parts: list[dict], abs_thresholds, rel_thresholds) -> di
 
 
 def _batches(dataset, batch_size: int, cfg: ExperimentConfig, *, shuffle: bool, seed: int = 0, pad: bool = False,
-             start_step: int = 0, num_epochs: int | None = None) -> pipeline.BatchIterator:
+             start_step: int = 0, num_epochs: int | None = None,
+             num_steps: int | None = None) -> pipeline.BatchIterator:
     """This process's rows of each global batch of ``dataset``, as the model takes them."""
     return pipeline.batch_iterator(
         dataset, batch_size=batch_size, seed=seed, shuffle=shuffle, drop_last=not pad, pad=pad, start_step=start_step,
-        num_epochs=num_epochs, prefetch=cfg.data.prefetch, num_workers=cfg.data.num_workers,
+        num_epochs=num_epochs, num_steps=num_steps, prefetch=cfg.data.prefetch, num_workers=cfg.data.num_workers,
         transform=lambda s: prepare_sample(s, cfg.data.use_object_mask),
         process_index=jax.process_index(), process_count=jax.process_count())
 
@@ -260,9 +261,10 @@ def _validate(state, eval_step, val_ds, batch_size: int, mesh, cfg: ExperimentCo
     keys = training.BATCH_KEYS + ("weight",)
     with _batches(val_ds, batch_size, cfg, shuffle=False, pad=True, num_epochs=1) as batches:
         for local in batches:
-            gb = training.global_batch(local, mesh, keys)
-            outputs, parts = eval_step(state, gb)
-            pred, gt, mask, weight = training.gather((outputs["depth"], gb["depth_gt"], gb["mask"], gb["weight"]))
+            batch = training.global_batch(local, mesh, keys)
+            outputs, parts = eval_step(state, batch)
+            pred, gt, mask, weight = training.gather((outputs["depth"], batch["depth_gt"], batch["mask"],
+                                                      batch["weight"]))
             real = weight > 0
             per_batch.append(metrics_lib.depth_metrics(pred[real], gt[real], mask[real],
                                                        abs_thresholds=cfg.val.abs_thresholds,
@@ -279,10 +281,10 @@ def _validate(state, eval_step, val_ds, batch_size: int, mesh, cfg: ExperimentCo
 def _pictures(state, eval_step, val_ds, batch_size: int, mesh, cfg, folder, step: int) -> None:
     """Pictures of validation sample ``val.picture_index`` (the last one when there are fewer)."""
     k, row = divmod(min(cfg.val.picture_index, len(val_ds) - 1), batch_size)
-    with _batches(val_ds, batch_size, cfg, shuffle=False, pad=True, start_step=k, num_epochs=1) as batches:
-        gb = training.global_batch(next(batches), mesh, training.BATCH_KEYS + ("weight",))
-    outputs, _ = eval_step(state, gb)
-    outputs, sample = training.gather((outputs, gb))
+    with _batches(val_ds, batch_size, cfg, shuffle=False, pad=True, start_step=k, num_steps=1) as batches:
+        batch = training.global_batch(next(batches), mesh, training.BATCH_KEYS + ("weight",))
+    outputs, _ = eval_step(state, batch)
+    outputs, sample = training.gather((outputs, batch))
     if jax.process_index() == 0:
         write_pictures(folder, step, {k: v[row] for k, v in outputs.items()}, {k: v[row] for k, v in sample.items()},
                        cfg.val.error_max)
@@ -459,7 +461,7 @@ def train_and_evaluate(config: ExperimentConfig, workdir) -> dict:
     _check_resumed_config(config, workdir)
     train_ds, val_ds = build_datasets(config, workdir)
     if val_ds is not None and config.val.num_samples:
-        val_ds = _First(val_ds, config.val.num_samples)
+        val_ds = _FirstSamples(val_ds, config.val.num_samples)
 
     mesh = training.make_mesh()
     batch_size = config.optim.batch_size
@@ -520,7 +522,7 @@ def train_and_evaluate(config: ExperimentConfig, workdir) -> dict:
     interrupted = failed = False
     log_every = max(config.train.log_every_steps, 1)
 
-    def due(every: int) -> bool:
+    def at_multiple_of(every: int) -> bool:  # the step is a multiple of ``every`` (0: never)
         return every > 0 and step % every == 0
 
     def checkpoint(metrics=None):
@@ -532,8 +534,9 @@ def train_and_evaluate(config: ExperimentConfig, workdir) -> dict:
         tqdm.write("train: compiling the training step (the first step includes it)...", file=sys.stderr)
     try:
         while step < total:
-            t0 = time.perf_counter()
-            state, m = train_step(state, training.global_batch(next(iterator), mesh))
+            batch = training.global_batch(next(iterator), mesh)
+            t0 = time.perf_counter()  # after the data: first_step_s is compile + one step
+            state, m = train_step(state, batch)
             step += 1
             data_step += 1
             meter.count()
@@ -545,7 +548,7 @@ def train_and_evaluate(config: ExperimentConfig, workdir) -> dict:
                     tqdm.write(f"train: compiled, and ran the first step, in {meter.first_step_s:.1f} s",
                                file=sys.stderr)
             bar.update(1)
-            if due(log_every) or step == total:
+            if at_multiple_of(log_every) or step == total:
                 record = _mean_records(pending)
                 pending = []
                 rate = meter.lap()
@@ -558,17 +561,18 @@ def train_and_evaluate(config: ExperimentConfig, workdir) -> dict:
                 bar.set_postfix(loss=f"{record['train/loss']:.4g}",
                                 samples_s=f"{record.get('samples_per_s', float('nan')):.3g}")
             validated = False
-            if eval_step is not None and (due(config.val.every_steps) or (step == total and config.val.every_steps)):
+            if eval_step is not None and (at_multiple_of(config.val.every_steps)
+                                          or (step == total and config.val.every_steps)):
                 last_val = _validate(state, eval_step, val_ds, val_bs, mesh, config)
                 log.write(dict(last_val, step=step, time=time.time()))
                 checkpoint({k: v for k, v in last_val.items() if math.isfinite(v)})
                 validated = True
                 meter.restart()  # keep validation out of the throughput
-            if eval_step is not None and (due(config.val.picture_every_steps)
+            if eval_step is not None and (at_multiple_of(config.val.picture_every_steps)
                                           or (step == total and config.val.picture_every_steps)):
                 _pictures(state, eval_step, val_ds, val_bs, mesh, config, workdir / "pictures", step)
                 meter.restart()
-            if not validated and (due(config.checkpoint.every_steps) or step == total):
+            if not validated and (at_multiple_of(config.checkpoint.every_steps) or step == total):
                 checkpoint()
             if stop.requested():
                 interrupted = True

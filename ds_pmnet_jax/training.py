@@ -204,7 +204,7 @@ def make_optimizer(optim, steps_per_epoch: int) -> optax.GradientTransformation:
 
     def adam(lr):
         schedule = piecewise_schedule(lr, steps_per_epoch, optim.decay_epochs, optim.decay_factor)
-        return optax.adam(schedule, b1=optim.b1, b2=optim.b2, eps=optim.eps)
+        return optax.adam(schedule, b1=optim.b1, b2=optim.b2, eps=optim.adam_eps)
 
     tx = optax.multi_transform(
         {"default": adam(optim.learning_rate), "matcher": adam(optim.matcher_learning_rate)},
@@ -423,7 +423,8 @@ def empty_trash(directory) -> None:
             shutil.rmtree(entry, ignore_errors=True)
 
 
-def _tree(state: TrainState, data_step: int) -> dict:
+def _checkpoint_payload(state: TrainState, data_step: int) -> dict:
+    """The tree a checkpoint holds: the train state's arrays and the data position."""
     return {"params": state.params, "batch_stats": state.batch_stats, "opt_state": state.opt_state,
             "step": state.step, "skipped": state.skipped, "data_step": np.asarray(data_step, np.int64)}
 
@@ -439,7 +440,8 @@ def save_checkpoint(manager: ocp.CheckpointManager, state: TrainState, data_step
     if step in manager.all_steps():
         return False
     empty_trash(manager.directory)
-    return manager.save(step, args=ocp.args.StandardSave(_tree(state, data_step)), metrics=metrics, force=force)
+    return manager.save(step, args=ocp.args.StandardSave(_checkpoint_payload(state, data_step)), metrics=metrics,
+                        force=force)
 
 
 def restore_latest_intact(manager: ocp.CheckpointManager, target, *,
@@ -508,7 +510,8 @@ def restore_checkpoint(manager: ocp.CheckpointManager, target, step: int | None 
     def abstract(x):
         return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding)
 
-    tree = {k: jax.tree_util.tree_map(abstract, v) for k, v in _tree(target, 0).items() if k != "data_step"}
+    tree = {k: jax.tree_util.tree_map(abstract, v) for k, v in _checkpoint_payload(target, 0).items()
+            if k != "data_step"}
     tree["data_step"] = np.zeros((), np.int64)
     restored = manager.restore(step, args=ocp.args.StandardRestore(tree))
     state = TrainState(step=restored["step"], params=restored["params"], batch_stats=restored["batch_stats"],

@@ -57,12 +57,14 @@ def test_every_config_file_in_the_folder_loads():
 
 def test_overrides_apply_and_are_checked():
     cfg = _load("synthetic_cpu", ["optim.learning_rate=5e-4", "model.propagation=fixed", "data.num_views=4",
-                                  "model.eps=(0, 3, 2, 1)", "train.num_steps=20", "data.height=64", "data.width=80"])
+                                  "model.perturbation_range=(0, 3, 2, 1)", "train.num_steps=20", "data.height=64",
+                                  "data.width=80"])
     assert cfg.optim.learning_rate == 5e-4 and cfg.model.propagation == "fixed" and cfg.data.num_views == 4
-    assert cfg.model.eps == (0.0, 3.0, 2.0, 1.0) and cfg.train.num_steps == 20
+    assert cfg.model.perturbation_range == (0.0, 3.0, 2.0, 1.0) and cfg.train.num_steps == 20
     assert (cfg.data.height, cfg.data.width) == (64, 80)
     base = _load("synthetic_cpu")
-    assert dataclasses.replace(cfg.model, propagation="plane_flow", eps=base.model.eps) == base.model
+    assert dataclasses.replace(cfg.model, propagation="plane_flow",
+                               perturbation_range=base.model.perturbation_range) == base.model
     with pytest.raises(ValueError, match="unknown key 'optim.lr'"):
         _load("synthetic_cpu", ["optim.lr=1"])
     with pytest.raises(ValueError, match="propagation"):
@@ -71,6 +73,18 @@ def test_overrides_apply_and_are_checked():
         _load("synthetic_cpu", ["data.kind=imagenet"])
     with pytest.raises(ValueError, match="best_mode"):
         _load("synthetic_cpu", ["checkpoint.best_mode=median"])
+
+
+def test_overrides_with_a_renamed_fields_old_name_set_the_new_field():
+    base = _load("synthetic_cpu")
+    old = _load("synthetic_cpu", ["model.eps=(0, 3, 2, 1)", "optim.eps=1e-3"])
+    assert old == _load("synthetic_cpu", ["model.perturbation_range=(0, 3, 2, 1)", "optim.adam_eps=1e-3"])
+    assert old.model.perturbation_range == (0.0, 3.0, 2.0, 1.0) and old.optim.adam_eps == 1e-3
+    assert base.model.perturbation_range == (0.0, 2.0, 2.0, 1.0) and base.optim.adam_eps == 1e-8
+    with pytest.raises(ValueError, match="both 'eps' and 'perturbation_range' are given.*'perturbation_range' only"):
+        _load("synthetic_cpu", ["model.eps=(0, 3, 2, 1)", "model.perturbation_range=(0, 3, 2, 1)"])
+    with pytest.raises(ValueError, match="optim.*both 'eps' and 'adam_eps'"):
+        _load("synthetic_cpu", ["optim.adam_eps=1e-3", "optim.eps=1e-3"])
 
 
 def test_ablation_configs_differ_only_in_the_two_sampler_switches():
@@ -86,9 +100,9 @@ def test_ablation_configs_differ_only_in_the_two_sampler_switches():
 
 def test_dtu_config_has_the_papers_recipe():
     cfg = _load("dtu")
-    assert cfg.model == DSPMNetConfig()  # m0 48, eps {-, 2, 2, 1}, plane flow + Laplace
+    assert cfg.model == DSPMNetConfig()  # m0 48, perturbation ranges {-, 2, 2, 1}, plane flow + Laplace
     assert (cfg.model.propagation, cfg.model.perturbation) == ("plane_flow", "laplace")
-    assert cfg.model.eps[1:] == (2.0, 2.0, 1.0) and cfg.model.m0 == 48
+    assert cfg.model.perturbation_range[1:] == (2.0, 2.0, 1.0) and cfg.model.m0 == 48
     o = cfg.optim
     assert (o.learning_rate, o.matcher_learning_rate, o.epochs, o.decay_epochs, o.decay_factor, o.batch_size) == \
         (1e-3, 1e-5, 16, (5, 9, 13), 0.2, 2)

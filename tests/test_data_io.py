@@ -308,6 +308,24 @@ def test_pair_round_trip(tmp_path):
     assert io.read_pair(p) == pairs
 
 
+def test_pairs_from_scores_ranks_positive_scores_best_first_ties_by_id(tmp_path):
+    scores = np.array([[9.0, 2.0, 5.0, 2.0, 0.0],
+                       [2.0, 9.0, 0.0, -1.0, 3.0],
+                       [5.0, 0.0, 9.0, 1.0, 1.0],
+                       [2.0, -1.0, 1.0, 9.0, np.nan],
+                       [0.0, 3.0, 1.0, np.nan, 9.0]], np.float32)
+    pairs = io.pairs_from_scores(scores)
+    # The diagonal, zero, negative and NaN scores are never listed; equal scores go by the smaller id.
+    assert pairs == [(0, [(2, 5.0), (1, 2.0), (3, 2.0)]), (1, [(4, 3.0), (0, 2.0)]),
+                     (2, [(0, 5.0), (3, 1.0), (4, 1.0)]), (3, [(0, 2.0), (2, 1.0)]), (4, [(1, 3.0), (2, 1.0)])]
+    assert io.pairs_from_scores(scores.tolist(), 1) == [(r, s[:1]) for r, s in pairs]  # nested lists too
+    assert io.pairs_from_scores(scores, 0) == [(r, []) for r, _ in pairs]
+    with pytest.raises(ValueError, match="max_sources must be >= 0"):
+        io.pairs_from_scores(scores, -1)
+    io.write_pair(tmp_path / "pair.txt", pairs)
+    assert io.read_pair(tmp_path / "pair.txt") == pairs
+
+
 @pytest.mark.parametrize(
     "text, line, match",
     [

@@ -186,6 +186,29 @@ def test_resize_views_k_against_opencv(H2, W2):
             np.testing.assert_allclose(_centroid(out[0, :, :, 0]) - [u2, v2], [0.5 * (s - 1)] * 2, atol=0.02)
 
 
+def test_scale_intrinsics_is_the_geometry_scaling_plus_the_half_pixel_shift():
+    """``layouts.scale_intrinsics`` is ``geometry.scale_intrinsics`` in K's float dtype (bit for
+    bit), plus ``0.5 (s - 1)`` on the principal point with ``half_pixel``, which is COLMAP's
+    corner-origin scaling (``colmap.resize_intrinsics``) to rounding; the input is left as it is."""
+    from ds_pmnet_jax import geometry
+    from ds_pmnet_jax.data import colmap
+
+    K = np.array([[500.3, 0.7, 319.9], [0.0, 498.1, 241.3], [0.0, 0.0, 1.0]])
+    for dtype in (np.float32, np.float64):
+        k = K.astype(dtype)
+        plain = layouts.scale_intrinsics(k, 536 / 640, 360 / 480)
+        assert plain.dtype == dtype
+        np.testing.assert_array_equal(plain, geometry.scale_intrinsics(k, 536 / 640, 360 / 480, xnp=np))
+        shifted = layouts.scale_intrinsics(k, 536 / 640, 360 / 480, half_pixel=True)
+        np.testing.assert_array_equal(shifted[:, :2], plain[:, :2])
+        np.testing.assert_allclose(shifted[:2, 2] - plain[:2, 2], [0.5 * (536 / 640 - 1), 0.5 * (360 / 480 - 1)],
+                                   rtol=0, atol=1e-4)  # float32 cx ~ 268 has ulps of 3e-5
+        np.testing.assert_array_equal(k, K.astype(dtype))
+    np.testing.assert_allclose(layouts.scale_intrinsics(K, 536 / 640, 360 / 480, half_pixel=True),
+                               colmap.resize_intrinsics(K, (640, 480), (536, 360)), rtol=0, atol=1e-12)
+    assert layouts.scale_intrinsics([[2, 0, 1], [0, 2, 1], [0, 0, 1]], 0.5, 0.5).dtype == np.float32
+
+
 def test_crop_helpers():
     rng = np.random.default_rng(0)
     images = rng.random((2, 53, 70, 3)).astype(np.float32)
@@ -605,6 +628,30 @@ def test_resume_matches_uninterrupted(start):
         resumed = [list(b["name"]) for b in it]
         assert it.step == 12
     assert resumed == full[start:]
+
+
+def test_num_steps_loads_only_the_batches_asked_for():
+    """Validation pictures take one batch: with ``num_steps=1`` no other sample is ever loaded."""
+    full = [list(b["name"]) for b in pipeline.batch_iterator(ToyDataset(13), batch_size=3, seed=9, num_epochs=3)]
+
+    class Counting(ToyDataset):
+        loaded: list = []
+
+        def __getitem__(self, i):
+            self.loaded.append(int(i))
+            return super().__getitem__(i)
+
+    for start, steps in ((0, 1), (3, 2), (10, 5)):  # the last stops at the end of epoch 2 (step 12)
+        ds = Counting(13)
+        ds.loaded = []
+        with pipeline.batch_iterator(ds, batch_size=3, seed=9, num_epochs=3, start_step=start, num_steps=steps,
+                                     prefetch=4) as it:
+            got = [list(b["name"]) for b in it]
+            time.sleep(0.05)  # the producer would have run ahead by now
+        want = full[start:start + steps]
+        assert got == want and sorted(ds.loaded) == sorted(int(n[1:]) for b in want for n in b)
+    with pytest.raises(ValueError, match="num_steps must be >= 1"):
+        pipeline.batch_iterator(ToyDataset(13), batch_size=3, seed=9, num_steps=0)
 
 
 def test_worker_exception_reaches_consumer():

@@ -12,7 +12,7 @@ import pytest
 import scipy.ndimage
 import scipy.stats
 
-from ds_pmnet_jax import costs, samplers
+from ds_pmnet_jax import checkpoints, costs, samplers
 from ds_pmnet_jax.data import synthetic
 from ds_pmnet_jax.losses import ds_pmnet_loss
 from ds_pmnet_jax.models.ds_pmnet import DSPMNet, DSPMNetConfig, expected_index_confidence
@@ -125,7 +125,7 @@ def test_base_pattern_and_config_validation():
     with pytest.raises(ValueError, match="propagation"):
         DSPMNetConfig(propagation="learned")
     with pytest.raises(ValueError, match="one value per level"):
-        DSPMNetConfig(eps=(2.0, 2.0))
+        DSPMNetConfig(perturbation_range=(2.0, 2.0))
     with pytest.raises(ValueError, match="m1"):
         DSPMNetConfig(m1=(0, 20, 8, 8))
     with pytest.raises(ValueError, match="matcher_layout"):
@@ -295,7 +295,13 @@ def test_ranges_starting_point_and_single_trace():
     b = _batch()
     dmin, dmax = (float(x) for x in b["depth_range"][0])
     outs = {}
-    variables = _init(DSPMNet(CONFIGS["plane_flow+laplace"]), b)
+    # The shipped weights (the default config's tree: loading them compiles nothing) with the flow
+    # predictors zeroed, as at initialisation (the gradient test below checks that they start so).
+    variables, shipped_cfg = checkpoints.load_variables(checkpoints.resolve("pretrained:ds_pmnet"))
+    assert shipped_cfg == CONFIGS["plane_flow+laplace"]
+    pi = variables["params"]["plane_indicator"]
+    for name in ("predictor_coarse", "predictor_residual"):
+        pi[name] = jax.tree_util.tree_map(jnp.zeros_like, pi[name])
     for name, cfg in CONFIGS.items():
         model = DSPMNet(cfg)
         v = variables
@@ -378,7 +384,7 @@ def test_every_parameter_gets_a_finite_nonzero_gradient():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["plane_flow+laplace", "fixed+uniform"])
-def test_a_few_hundred_adam_steps_cut_the_depth_error(name):
+def test_a_hundred_adam_steps_cut_the_depth_error_fivefold(name):
     b = _batch(64, 80, views=3)
     cfg = CONFIGS[name]
     model = DSPMNet(cfg)
@@ -407,10 +413,12 @@ def test_a_few_hundred_adam_steps_cut_the_depth_error(name):
     opt_state = opt.init(params)
     before = float(mae(params, stats))
     base = jax.random.key(0)
-    for i in range(200):
+    # The MAE falls by 8-13x between steps 50 and 75 and by 11-16x by step 100 (both rows,
+    # measured on an AVX2 CPU), so 100 steps leave a wide margin over the 5x asked here.
+    for i in range(100):
         params, stats, opt_state, loss = step(params, stats, opt_state, jax.random.fold_in(base, i))
     after = float(mae(params, stats))
     print(f"{name}: full-resolution depth MAE {before:.4f} -> {after:.4f} ({before / after:.1f}x), "
           f"final loss {float(loss):.3f}")
     assert np.isfinite(after)
-    assert after * 3 <= before
+    assert after * 5 <= before

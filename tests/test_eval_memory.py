@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from test_ds_pmnet import _batch
 
+from ds_pmnet_jax import checkpoints
 from ds_pmnet_jax.models.ds_pmnet import DSPMNet, DSPMNetConfig
 from ds_pmnet_jax.modules.features import FeaturePyramid, features_per_view
 from ds_pmnet_jax.modules.matcher import (
@@ -65,7 +66,7 @@ def test_tiled_matcher_is_the_matcher():
     kwargs = dict(groups=4, uncertainty_channels=(8, 4), regulariser_channels=4)
     inputs = _matcher_inputs()
     variables = _perturb(ProbabilisticMatcher(**kwargs).init(jax.random.key(0), *inputs))
-    whole = ProbabilisticMatcher(**kwargs).apply(variables, *inputs)
+    whole = jax.jit(ProbabilisticMatcher(**kwargs).apply)(variables, *inputs)
 
     class Tiled(nn.Module):  # the matcher's variables under "tiles"
         tiles: int = 3
@@ -77,13 +78,13 @@ def test_tiled_matcher_is_the_matcher():
 
     wrapped = {"params": {"tiles": variables["params"]}, "batch_stats": {"tiles": variables["batch_stats"]}}
     for tiles in (2, 3, 5):
-        got = Tiled(tiles=tiles).apply(wrapped, *inputs)
+        got = jax.jit(Tiled(tiles=tiles).apply)(wrapped, *inputs)
         for key, want in whole.items():
             np.testing.assert_allclose(got[key], want, atol=1e-6, err_msg=f"{key}, {tiles} tiles")  # seen: 2.4e-7
     # With less context the rows next to a cut change (seen: 3e-5 with one row less, 0.03 with
     # none): the halo is what makes it exact.
     for halo, at_least in ((ROW_TILE_HALO - 1, 1e-5), (0, 1e-3)):
-        short = Tiled(tiles=3, halo=halo).apply(wrapped, *inputs)
+        short = jax.jit(Tiled(tiles=3, halo=halo).apply)(wrapped, *inputs)
         assert float(jnp.max(jnp.abs(short["prob"] - whole["prob"]))) > at_least, halo
 
 
@@ -131,8 +132,10 @@ def test_model_with_row_windows_equals_the_untiled_forward():
     b = _batch(64, 80, 3)
     plain_cfg = DSPMNetConfig(eval_tile_size=0)
     args = (b["images"], b["K"], b["E"], b["depth_range"])
-    variables = _perturb(jax.jit(lambda k: DSPMNet(plain_cfg).init({"params": k}, *args, key=jax.random.key(1)))(
-        jax.random.key(0)))
+    # The shipped weights (the default config's tree; loading them compiles nothing), perturbed.
+    shipped, shipped_cfg = checkpoints.load_variables(checkpoints.resolve("pretrained:ds_pmnet"))
+    assert dataclasses.replace(shipped_cfg, eval_tile_size=0) == plain_cfg
+    variables = _perturb(shipped)
     plain = jax.jit(lambda v: DSPMNet(plain_cfg).apply(v, *args, key=jax.random.key(2)))
     # 64 x 80 with 16 hypotheses at scale 4 and 16 at scale 3: 6 and 2 row windows.
     tiled_cfg = dataclasses.replace(plain_cfg, eval_tile_size=15_000)

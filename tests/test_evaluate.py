@@ -9,8 +9,9 @@ References: the outputs on disk are compared with an independent route to the sa
 ``fold_in(key(seed), view_id)``, ``fusion.fuse`` on those in-memory maps, the pictures
 recomputed with ``viz`` and MAE/RMSE written out in numpy.
 
-The slow test runs the PatchmatchNet issue's acceptance check on the real DTU scan24 (49 views,
-800x600) against the official fused cloud.
+The slow test runs the PatchmatchNet issue's acceptance check on the real DTU scan24 (800x600)
+against the official run's per-view fusion masks, on 3 of its 49 views;
+``benchmarks/bench_dtu_fused_cloud.py`` runs all 49 against the official fused cloud.
 """
 
 import contextlib
@@ -347,46 +348,47 @@ def test_random_init_runs_end_to_end(scenes, tmp_path):
     assert depth.shape == (H, W) and np.isfinite(depth).all()
 
 
+# Three reference views whose ten pair.txt sources all lie in one set of 12 views: the smallest
+# such set of scan24, so 12 forwards check three views' fusion exactly as in the 49-view run.
+FUSION_REFS = (3, 4, 6)
+
+
 @pytest.mark.slow
-def test_dtu_scan24_matches_the_official_fused_cloud(tmp_path):
-    """The PatchmatchNet issue's acceptance check: 49 views at 800x600, 5 views each, the
-    official DTU fusion (all 10 pair.txt sources, photo 0.8, 3 consistent)."""
+def test_dtu_scan24_fusion_masks_match_the_official_run(tmp_path):
+    """The PatchmatchNet issue's acceptance check on three of scan24's 49 views at 800x600, 5
+    views each, with the official DTU fusion (all 10 pair.txt sources, photo 0.8, 3 consistent).
+
+    A view's geometric, photometric and final masks depend only on its own depth and confidence
+    and on its sources' depths, so inferring the views of ``FUSION_REFS`` and their sources gives
+    those three views' masks as the whole-scene run does. The whole scene (the fused cloud's
+    point count and voxel IoU against the official cloud) is
+    ``benchmarks/bench_dtu_fused_cloud.py``."""
     scene = shared_path("data", "dtu_scan24")
-    official = shared_path("reference", "patchmatchnet", "scan24_fused.ply")
     stats = json.loads(shared_path("reference", "patchmatchnet", "summary_stats.json").read_text())
-    stats = stats["fusion_49_views_800x600"]
+    official = {e["view"]: e for e in stats["fusion_49_views_800x600"]["per_view_mask_fraction"]}
+    sources = {ref: [s for s, _ in src] for ref, src in io.read_pair(scene / "pair.txt")}
+    views = sorted(set(FUSION_REFS).union(*(sources[ref][:10] for ref in FUSION_REFS)))
+    assert len(views) == 12
     ckpt = tmp_path / "ckpt"
     from ds_pmnet_jax import convert
 
     assert convert.main([str(shared_path("reference", "patchmatchnet", "model_000007.ckpt")), str(ckpt)]) == 0
-    start = time.perf_counter()
-    # The official run's own random draws (torch_rng.OfficialEvalDraws): with another draw,
-    # sparse isolated points land elsewhere (two of our runs with JAX seeds 0 and 1 had a voxel
-    # IoU of only 0.888 with each other).
+    # The official run's own random draws (torch_rng.OfficialEvalDraws, by each view's position in
+    # pair.txt, so a subset draws what the whole run drew): with another draw, sparse isolated
+    # points land elsewhere.
     rc = evaluate.main(["--config", CONFIG, "--checkpoint", str(ckpt), "--scene", str(scene),
-                        "--out", str(tmp_path / "out"), "--no-progress", "draws=official_eval"])
-    elapsed = time.perf_counter() - start
+                        "--out", str(tmp_path / "out"), "--no-progress", "draws=official_eval",
+                        f"views={tuple(views)}"])
     assert rc == 0
     report = _read_report(tmp_path / "out", "dtu_scan24")
-    points, _ = fusion.read_ply(tmp_path / "out" / "dtu_scan24" / "fused.ply")
-    official_points, _ = fusion.read_ply(official)
-    iou = fusion.voxel_iou(points, official_points, 1.5)
-    ratio = len(points) / stats["fused_points_full"]
-    forward = np.asarray(list(report["forward_seconds"].values()))
-    print(f"\nscan24: {len(points):,} points ({100 * (ratio - 1):+.3f} % vs the official "
-          f"{stats['fused_points_full']:,}); 1.5 mm voxel IoU {iou:.4f}; evaluate.py {elapsed:.0f} s "
-          f"(forward median {np.median(forward):.2f} s, fusion {report['fusion_s']:.0f} s)")
-    assert len(report["inferred"]) == 49 and report["failures"] == []
-    # The issue asks for 5 % and 0.95; with the official draws we measured +0.001 % and 0.9991.
-    assert abs(ratio - 1) <= 0.005
-    assert iou >= 0.98
-    diffs = {k: [] for k in ("geo", "photo", "final")}
-    for entry in stats["per_view_mask_fraction"]:
-        ours = report["fusion_per_view"][str(entry["view"])]
-        for k in diffs:
-            diffs[k].append(ours[k] - entry[k])
-    for k, d in diffs.items():
-        print(f"per-view {k} mask fraction: max |ours - official| {np.abs(d).max():.4f}")
-        assert np.abs(d).max() <= 0.002, k  # measured 1e-4
-    mean_final = np.mean([report["fusion_per_view"][str(e["view"])]["final"] for e in stats["per_view_mask_fraction"]])
-    assert abs(mean_final - stats["mean_final_mask_fraction"]) <= 1e-3
+    assert sorted(report["inferred"]) == views and report["failures"] == []
+    for ref in FUSION_REFS:
+        ours = report["fusion_per_view"][str(ref)]
+        assert ours["missing_sources"] == [] and ours["sources"] == sources[ref][:10]
+        for k in ("geo", "photo", "final"):
+            print(f"view {ref} {k} mask fraction: ours {ours[k]:.6f}, official {official[ref][k]:.6f}")
+            assert abs(ours[k] - official[ref][k]) <= 0.002, (ref, k)  # the 49-view run measured 1e-4
+    # Every other view has sources outside the set: it is fused from fewer, as the report says.
+    for v in set(views) - set(FUSION_REFS):
+        ours = report["fusion_per_view"][str(v)]
+        assert ours["missing_sources"] == [s for s in sources[v][:10] if s not in views], v

@@ -53,8 +53,10 @@ def test_exported_model_runs_without_flax_and_equals_model_apply(name, tmp_path)
     assert sorted(got.files) == sorted(signature["outputs"])
 
     variables, model_config = checkpoints.load_variables(checkpoints.resolve(f"pretrained:{name}"))
-    # jax.random.key(7)'s data is [0, 7]: the runner's key.
-    want = build_model(model_config).apply(variables, *inputs.values(), key=jax.random.key(7))
+    # jax.random.key(7)'s data is [0, 7]: the runner's key. Jitted, as a user runs the model
+    # (op by op, most of the time goes to compiling single operations).
+    model = build_model(model_config)
+    want = jax.jit(lambda v, *a: model.apply(v, *a, key=jax.random.key(7)))(variables, *inputs.values())
     for k in got.files:
         np.testing.assert_allclose(got[k], np.asarray(want[k]), rtol=1e-5, atol=1e-5, err_msg=k)
     assert np.all(got["depth"] > 0)

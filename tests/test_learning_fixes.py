@@ -30,7 +30,7 @@ def _settled_flows(norm: str):
     # phi_1..phi_3 of a reference; the levels' features differ in scale, as a pyramid's may.
     feats = tuple(jnp.asarray(rng.normal(scale=s, size=(2, 6 * 2 ** k, 8 * 2 ** k, c)), jnp.float32)
                   for k, (c, s) in enumerate(((16, 1.0), (8, 2.0), (8, 0.5))))
-    module = PlaneIndicator(num_neighbors=8, radius=2, width=8, num_blocks=2, decoder_norm=norm)
+    module = PlaneIndicator(num_neighbors=8, corr_radius=2, width=8, num_blocks=2, decoder_norm=norm)
     variables = module.init(jax.random.key(0), feats, train=False)
     # Non-zero predictors (zero at initialisation), so the flows depend on the normalisation.
     params = jax.tree_util.tree_map_with_path(

@@ -369,6 +369,72 @@ def test_a_view_without_its_record_is_computed_again(tmp_path, fake_predictor):
     np.testing.assert_allclose(result["rows"][0]["mae"], _reference(scene_a)["mae"], rtol=1e-12)
 
 
+def test_records_made_before_the_eps_rename_match_the_same_settings(tmp_path, fake_predictor):
+    """Per-view records written when ``DSPMNetConfig.perturbation_range`` was still called
+    ``eps`` (``settings.model.eps``) are not "made otherwise" by the same values: a rerun skips
+    the views; other values are reported under the new name; both names make a damaged record."""
+    a, _ = _scene(tmp_path / "data" / "scene_a", 1)
+    out = tmp_path / "out"
+    cfg = dataclasses.replace(CFG, model=DSPMNetConfig())
+    evaluate.run(cfg, WEIGHTS, [a], out, progress=False, log=lambda m: None)
+    records = sorted((out / "scene_a" / "made_by").glob("*.json"))
+    assert len(records) == 3
+    for path in records:  # as the older version wrote them
+        record = json.loads(path.read_text())
+        model = record["settings"]["model"]
+        assert model["perturbation_range"] == [0.0, 2.0, 2.0, 1.0] and "eps" not in model
+        record["settings"]["model"] = {("eps" if k == "perturbation_range" else k): v for k, v in model.items()}
+        path.write_text(json.dumps(record))
+    reader = inference.SceneReader(a, num_views=3)
+    made_by = evaluate.maps_settings(cfg, inference.weights_digest(WEIGHTS))
+    assert [inference.record_differences(reader, out / "scene_a", vid, made_by) for vid in reader.view_ids] == \
+        [[], [], []]
+    assert inference.outputs_made_otherwise(reader, out / "scene_a", made_by) == {}
+    other = evaluate.maps_settings(dataclasses.replace(cfg, model=DSPMNetConfig(perturbation_range=(0, 3, 2, 1))),
+                                   inference.weights_digest(WEIGHTS))
+    assert inference.record_differences(reader, out / "scene_a", 0, other) == [
+        "model.perturbation_range: [0.0, 2.0, 2.0, 1.0] then, [0, 3, 2, 1] now"]
+    before = {p.name: p.read_bytes() for p in records}
+    result = evaluate.run(cfg, WEIGHTS, [a], out, progress=False, log=lambda m: None)
+    assert result["results"]["scene_a"]["report"].skipped == [0, 1, 2]
+    assert {p.name: p.read_bytes() for p in records} == before  # skipped views keep their records
+    # An old and a new name in one record: damaged, like an unreadable one (computed again).
+    record = json.loads(records[0].read_text())
+    record["settings"]["model"]["perturbation_range"] = record["settings"]["model"]["eps"]
+    records[0].write_text(json.dumps(record))
+    assert inference.record_differences(reader, out / "scene_a", 0, made_by) is None
+
+
+
+def test_each_input_file_is_hashed_once_per_run_and_again_when_it_changes(tmp_path, fake_predictor, monkeypatch):
+    """Every view's record lists the SHA-256 of the 3 cams and 3 images it read: 6 files, each
+    read by all 3 views. A run hashes each once (not 18 times), a rerun's pre-check once again,
+    and a file edited between two runs is hashed anew and found changed."""
+    a, _ = _scene(tmp_path / "data" / "scene_a", 1)
+    out = tmp_path / "out"
+    hashed = []
+
+    class CountingHashlib:  # inference's hashlib, counting the hashes of file contents
+        @staticmethod
+        def sha256(data=b""):
+            if data:
+                hashed.append(hashlib.sha256(data).hexdigest())
+            return hashlib.sha256(data)
+
+    monkeypatch.setattr(inference, "hashlib", CountingHashlib)
+    evaluate.run(CFG, WEIGHTS, [a], out, progress=False, log=lambda m: None)
+    files = sorted((a / "cams").glob("*_cam.txt")) + sorted((a / "images").glob("*.png"))
+    assert len(files) == 6 and sorted(hashed) == sorted(hashlib.sha256(f.read_bytes()).hexdigest() for f in files)
+    hashed.clear()
+    result = evaluate.run(CFG, WEIGHTS, [a], out, progress=False, log=lambda m: None)  # all done: checked, skipped
+    assert result["results"]["scene_a"]["report"].skipped == [0, 1, 2] and len(hashed) == 6
+    hashed.clear()
+    cam = a / "cams" / "00000001_cam.txt"
+    cam.write_text(cam.read_text() + "\n")
+    with pytest.raises(ValueError, match="cams/00000001_cam.txt: changed since"):
+        evaluate.run(CFG, WEIGHTS, [a], out, progress=False, log=lambda m: None)
+    assert len(hashed) == 6 and hashlib.sha256(cam.read_bytes()).hexdigest() in hashed
+
 # --------------------------------------------------------------------------------------------
 # unusable scenes stop the run before random weights compile; --strict fails on any failure
 # --------------------------------------------------------------------------------------------

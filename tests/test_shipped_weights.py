@@ -35,6 +35,23 @@ def test_shipped_ds_pmnet_keeps_its_measured_accuracy_on_real_frames():
     assert prob.shape == hit.shape and 0.0 <= prob.min() and prob.max() <= 1.0
 
 
+def test_shipped_configs_written_with_the_old_eps_name_load_with_the_same_values():
+    """The shipped ``model_config.json`` and ``eval_config.json`` predate the rename of
+    ``DSPMNetConfig.eps`` to ``perturbation_range`` and are left as they were shipped: they load
+    with the same values (issue #15 item 5)."""
+    from ds_pmnet_jax import config as config_lib
+
+    folder = checkpoints.resolve("pretrained:ds_pmnet")
+    raw = json.loads((folder / "model_config.json").read_text())
+    assert raw["eps"] == [0.0, 2.0, 2.0, 1.0] and "perturbation_range" not in raw  # the file as shipped
+    model = config_lib.load_json(folder / "model_config.json")
+    assert isinstance(model, DSPMNetConfig) and model.perturbation_range == (0.0, 2.0, 2.0, 1.0)
+    assert {k: v for k, v in config_lib.to_dict(model).items() if k != "perturbation_range"} == \
+        {k: v for k, v in raw.items() if k != "eps"}
+    assert checkpoints.eval_defaults("pretrained:ds_pmnet").model == model
+    assert config_lib.upgrade(raw) == config_lib.to_dict(model)
+
+
 def test_evaluate_runs_the_shipped_model_by_name_without_a_config(tmp_path, capsys):
     scene = shared_path("data", "dvmvs_hololens")
     out = tmp_path / "out"

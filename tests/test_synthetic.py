@@ -417,7 +417,7 @@ def test_pair_scores_closed_form_on_a_small_patch():
         assert centre_angle == pytest.approx(5.0 * ((j + 1) // 2), abs=1e-9)
         assert scores[0, j] / count == pytest.approx(float(_mvsnet_g(centre_angle)), abs=0.03)
     # 5-degree views (1, 2) rank above the 10-degree ones (3, 4).
-    pairs = syn.pairs_from_scores(scores)
+    pairs = io.pairs_from_scores(scores)
     assert {s for s, _ in pairs[0][1][:2]} == {1, 2}
 
 

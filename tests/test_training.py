@@ -49,7 +49,7 @@ BASELINE_SAMPLERS = ["model.propagation=fixed", "model.perturbation=uniform"]
 # arithmetic (a bias before a softmax, a weight whose contributions cancel) moves by +-lr on
 # rounding noise alone, differently for every reduction order. With eps = 1e-3 the update is
 # smooth in g and two reduction orders can be compared to 1e-5.
-SMOOTH_ADAM = ["optim.eps=1e-3"]
+SMOOTH_ADAM = ["optim.adam_eps=1e-3"]
 # ... and L_depth in the data's units: in depth-range units the synthetic scenes' gradients are
 # ~80 times larger, which makes eps = 1e-3 small again (the layouts then differ by rounding).
 DATA_UNITS_LOSS = ["loss.depth_units=dataset"]
@@ -109,8 +109,8 @@ def tiny():
 @pytest.mark.slow
 def test_sharded_step_matches_single_device_step(tiny):
     assert jax.device_count() == 2
-    gb = training.global_batch(tiny.batch, tiny.meshes[2])
-    shards = gb["images"].addressable_shards
+    batch = training.global_batch(tiny.batch, tiny.meshes[2])
+    shards = batch["images"].addressable_shards
     assert len(shards) == 2 and {s.data.shape[0] for s in shards} == {1}  # one sample per device
     assert {d.id for d in tiny.new[2].params["features"]["conv0"]["conv"]["kernel"].devices()} == {0, 1}
     m1, m2 = jax.device_get(tiny.metrics[1]), jax.device_get(tiny.metrics[2])
@@ -187,9 +187,9 @@ def test_checkpoint_restores_onto_another_device_count(tiny, tmp_path):
     for a, b in zip(_leaves(restored), _leaves(tiny.new[2])):
         np.testing.assert_array_equal(a, b)
     # The restored state trains exactly like the saved one moved to one device.
-    gb1 = training.global_batch(tiny.batch, tiny.meshes[1])
-    cont1, _ = tiny.steps[1](restored, gb1)
-    cont_ref, _ = tiny.steps[1](jax.device_put(tiny.new[2], training.replicated(tiny.meshes[1])), gb1)
+    batch1 = training.global_batch(tiny.batch, tiny.meshes[1])
+    cont1, _ = tiny.steps[1](restored, batch1)
+    cont_ref, _ = tiny.steps[1](jax.device_put(tiny.new[2], training.replicated(tiny.meshes[1])), batch1)
     for a, b in zip(_leaves(cont1), _leaves(cont_ref)):
         np.testing.assert_array_equal(a, b)
     assert tiny.steps[1]._cache_size() == 1  # a restored state is the same type: no recompile on resume
@@ -269,6 +269,26 @@ def test_resuming_with_another_model_or_data_config_stops_before_config_json_is_
     train_lib._check_resumed_config(changed, workdir)
 
 
+def test_a_workdir_saved_before_the_eps_renames_resumes_without_a_difference(tmp_path):
+    """``config.json`` written before ``model.eps`` became ``model.perturbation_range`` and
+    ``optim.eps`` became ``optim.adam_eps`` (e.g. /work/runs/hololens_full) reads as the same config."""
+    from ds_pmnet_jax import train as train_lib
+
+    workdir = tmp_path / "run"
+    base = config_lib.load_config(SYNTHETIC_CPU, ["train.compilation_cache_dir=''"])
+    (workdir / "checkpoints" / "30").mkdir(parents=True)
+    tree = config_lib.to_dict(base)
+    tree["model"] = {("eps" if k == "perturbation_range" else k): v for k, v in tree["model"].items()}
+    tree["optim"] = {("eps" if k == "adam_eps" else k): v for k, v in tree["optim"].items()}
+    (workdir / "config.json").write_text(json.dumps(tree, indent=2) + "\n")
+    assert config_lib.load_json(workdir / "config.json") == base
+    train_lib._check_resumed_config(base, workdir)  # no difference: resumes
+    changed = config_lib.apply_overrides(base, ["model.perturbation_range=(0, 3, 2, 1)"])
+    with pytest.raises(ValueError) as info:
+        train_lib._check_resumed_config(changed, workdir)
+    assert "(model.perturbation_range: [0.0, 2.0, 2.0, 1.0] -> [0.0, 3.0, 2.0, 1.0])" in str(info.value)
+
+
 def test_matcher_partition_on_the_model_params():
     cfg = config_lib.load_config(SYNTHETIC_CPU, TINY_MODEL)
     tx = training.make_optimizer(cfg.optim, steps_per_epoch=10)
@@ -289,7 +309,7 @@ def test_schedule_and_matcher_rate_closed_form():
     # Adam with a constant gradient g: m_hat = g, v_hat = g^2, so the update is -lr_t g / (|g| + eps)
     # (to float32 rounding of the bias corrections, ~1e-5).
     optim = OptimConfig(learning_rate=1e-3, matcher_learning_rate=1e-5, decay_epochs=(1, 3), decay_factor=0.2,
-                        eps=1e-12)
+                        adam_eps=1e-12)
     tx = training.make_optimizer(optim, steps_per_epoch=2)
     params = {"features": {"w": jnp.ones(3)}, "matcher1": {"w": jnp.ones(2)}, "matcher4": {"b": jnp.ones(1)},
               "plane_indicator": {"w": jnp.ones(2)}}
@@ -310,7 +330,7 @@ def test_schedule_and_matcher_rate_closed_form():
 
 def test_global_norm_clipping_comes_first():
     # With eps = 1 Adam's first update -lr g / (|g| + 1) depends on the scale of g, so clipping shows.
-    base = dict(learning_rate=1e-2, matcher_learning_rate=1e-2, eps=1.0, decay_epochs=())
+    base = dict(learning_rate=1e-2, matcher_learning_rate=1e-2, adam_eps=1.0, decay_epochs=())
     params = {"features": {"w": jnp.zeros(4)}}
     grads = {"features": {"w": jnp.array([3.0, 4.0, 0.0, 0.0])}}  # global norm 5
     clipped = training.make_optimizer(OptimConfig(clip_global_norm=1.0, **base), 1)

@@ -55,7 +55,7 @@ The colmap2mvsnet score: for views ``i != j``, ``score(i, j) = sum over the 3D p
 of G(theta)``, theta the angle (degrees) at the point between the rays to the two camera centres,
 ``G(theta) = exp(-(theta - 5)^2 / (2 sigma^2))`` with ``sigma = 1`` for ``theta <= 5`` and
 ``sigma = 10`` above. Each view lists up to ``max_sources`` views with ``score > 0``, best first
-(ties: smaller id first).
+(ties: smaller id first; :func:`ds_pmnet_jax.data.io.pairs_from_scores`, shared with the synthetic scenes).
 """
 
 from __future__ import annotations
@@ -105,7 +105,6 @@ __all__ = [
     "depth_range",
     "triangulation_angle_weight",
     "pair_scores",
-    "select_sources",
     "build_views",
     "import_colmap",
     "main",
@@ -930,7 +929,9 @@ def resize_intrinsics(K, old_size: tuple[int, int], new_size: tuple[int, int]) -
     ``u * w' / w``. So the scaling is exact in COLMAP's corner-origin convention; in ours (pixel
     centres at integers) it is ``c' = (c + 0.5) * s - 0.5``. (This differs from
     :func:`ds_pmnet_jax.geometry.scale_intrinsics` alone, which scales without the half-pixel
-    shift, the MVSNet convention for feature pyramids.)
+    shift, the MVSNet convention for feature pyramids; it is the map of
+    ``layouts.scale_intrinsics(K, sx, sy, half_pixel=True)``, computed here through the corner
+    origin, so the two agree to rounding.)
     """
     sx = new_size[0] / old_size[0]
     sy = new_size[1] / old_size[1]
@@ -1025,22 +1026,6 @@ def pair_scores(centers, xyz, obs_point, obs_view) -> np.ndarray:
             theta = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
             np.add.at(scores, (va.ravel(), vb.ravel()), triangulation_angle_weight(theta).ravel())
     return scores + scores.T
-
-
-def select_sources(scores, max_sources: int = 10) -> list[tuple[int, list[tuple[int, float]]]]:
-    """pair.txt entries from a score matrix ``[N, N]``: per view the ``max_sources`` best views
-    with score > 0, best first (ties broken by the smaller id)."""
-    scores = np.asarray(scores, np.float64)
-    if max_sources < 0:
-        raise ValueError(f"max_sources must be >= 0, got {max_sources}")
-    pairs = []
-    for ref in range(scores.shape[0]):
-        row = scores[ref]
-        cand = np.nonzero(row > 0)[0]
-        cand = cand[cand != ref]
-        order = cand[np.lexsort((cand, -row[cand]))]
-        pairs.append((ref, [(int(j), float(row[j])) for j in order[:max_sources]]))
-    return pairs
 
 
 @dataclasses.dataclass(frozen=True)
@@ -1149,7 +1134,7 @@ def build_views(
         depth_ranges=ranges,
         depth_from_track=from_track,
         scores=scores,
-        pairs=select_sources(scores, max_sources),
+        pairs=io.pairs_from_scores(scores, max_sources),
     )
 
 

@@ -40,6 +40,7 @@ __all__ = [
     "write_cam",
     "read_pair",
     "write_pair",
+    "pairs_from_scores",
     "read_pfm",
     "write_pfm",
     "read_image",
@@ -507,6 +508,23 @@ def write_pair(path, pairs) -> None:
         rows.append(" ".join(items))
     with open(path, "w", newline="\n") as f:
         f.write("\n".join(rows) + "\n")
+
+
+def pairs_from_scores(scores, max_sources: int = 10) -> list[tuple[int, list[tuple[int, float]]]]:
+    """pair.txt entries (as :func:`write_pair` takes them) from a view-score matrix ``[N, N]``:
+    per view, up to ``max_sources`` other views with score > 0, best first (ties broken by the
+    smaller id). The view selection of both the COLMAP import and the synthetic scenes."""
+    scores = np.asarray(scores, np.float64)
+    if max_sources < 0:
+        raise ValueError(f"max_sources must be >= 0, got {max_sources}")
+    pairs = []
+    for ref in range(scores.shape[0]):
+        row = scores[ref]
+        cand = np.nonzero(row > 0)[0]
+        cand = cand[cand != ref]
+        order = cand[np.lexsort((cand, -row[cand]))]
+        pairs.append((ref, [(int(j), float(row[j])) for j in order[:max_sources]]))
+    return pairs
 
 
 # --------------------------------------------------------------------------------------------

@@ -46,6 +46,7 @@ import pathlib
 import cv2
 import numpy as np
 
+from ds_pmnet_jax import geometry
 from ds_pmnet_jax.data import io
 
 __all__ = [
@@ -195,10 +196,15 @@ def resize_nearest(a: np.ndarray, height: int, width: int, *, half_pixel: bool =
 
 
 def scale_intrinsics(K: np.ndarray, sx: float, sy: float, *, half_pixel: bool = False) -> np.ndarray:
-    """K ``[..., 3, 3]`` for an image resized by ``(sx, sy)`` (see the module docstring)."""
-    K = np.array(K, dtype=np.float64 if np.asarray(K).dtype == np.float64 else np.float32, copy=True)
-    K[..., 0, :] *= sx
-    K[..., 1, :] *= sy
+    """K ``[..., 3, 3]`` for an image resized by ``(sx, sy)`` (see the module docstring): a float64
+    or float32 copy of :func:`ds_pmnet_jax.geometry.scale_intrinsics` (the MVSNet ``K[:2] *= s``),
+    with ``half_pixel`` the shift ``0.5 (s - 1)`` of the principal point on top."""
+    K = np.asarray(K, dtype=np.float64 if np.asarray(K).dtype == np.float64 else np.float32)
+    # Scaled in numpy's promotion of K with the factors (a NumPy float64 factor scales a float32 K
+    # in float64, a Python float in float32), then stored in K's dtype; a new array, so the shift
+    # below leaves the input as it was.
+    work = np.result_type(K, sx, sy)
+    K = geometry.scale_intrinsics(K.astype(work), sx, sy, xnp=np).astype(K.dtype, copy=False)
     if half_pixel:
         K[..., 0, 2] += 0.5 * (sx - 1.0)
         K[..., 1, 2] += 0.5 * (sy - 1.0)

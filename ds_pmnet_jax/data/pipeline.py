@@ -45,28 +45,37 @@ def _per_epoch(n: int, batch_size: int, drop_last: bool) -> int:
 
 
 def batch_plan(n: int, *, batch_size: int, seed: int, shuffle: bool = True, drop_last: bool = True,
-               pad: bool = False, start_step: int = 0, num_epochs: int | None = None):
+               pad: bool = False, start_step: int = 0, num_epochs: int | None = None,
+               num_steps: int | None = None):
     """Yield ``(step, epoch, indices, weight)`` from global step ``start_step`` on.
 
     ``indices`` are the dataset rows of the global batch; ``weight`` is float32 ones, with 0 for
     the rows ``pad`` added. ``num_epochs`` None runs forever; otherwise the plan ends after that
     many epochs (counting from epoch 0, so a resumed plan ends at the same place as an
-    uninterrupted one).
+    uninterrupted one). ``num_steps`` ends it after that many batches from ``start_step``
+    (whichever end comes first).
     """
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     if start_step < 0:
         raise ValueError(f"start_step must be >= 0, got {start_step}")
+    if num_steps is not None and num_steps < 1:
+        raise ValueError(f"num_steps must be >= 1 (or None), got {num_steps}")
     if pad and drop_last:
         raise ValueError("pad fills the incomplete last batch: it needs drop_last=False")
     per_epoch = _per_epoch(n, batch_size, drop_last)
     if per_epoch == 0:
         raise ValueError(f"a dataset of {n} samples gives no batch of {batch_size} (drop_last={drop_last})")
     step = int(start_step)
-    while num_epochs is None or step < per_epoch * num_epochs:
+    end = per_epoch * num_epochs if num_epochs is not None else None
+    if num_steps is not None:
+        end = step + int(num_steps) if end is None else min(end, step + int(num_steps))
+    while end is None or step < end:
         epoch, b = divmod(step, per_epoch)
         order = epoch_permutation(n, seed, epoch, shuffle)
         for j in range(b, per_epoch):
+            if end is not None and step >= end:
+                return
             indices = order[j * batch_size : (j + 1) * batch_size]
             weight = np.ones(len(indices), np.float32)
             if pad and len(indices) < batch_size:
@@ -166,14 +175,15 @@ class BatchIterator:
     def __init__(self, dataset, *, batch_size: int, seed: int, shuffle: bool = True, drop_last: bool = True,
                  pad: bool = False, prefetch: int = 2, start_step: int = 0, num_workers: int = 1,
                  num_epochs: int | None = None, transform: Callable[[dict], dict] | None = None,
-                 process_index: int = 0, process_count: int = 1):
+                 process_index: int = 0, process_count: int = 1, num_steps: int | None = None):
         if prefetch < 1:
             raise ValueError(f"prefetch must be >= 1, got {prefetch}")
         if num_workers < 1:
             raise ValueError(f"num_workers must be >= 1, got {num_workers}")
         rows = process_rows(batch_size, process_index, process_count)
         self._plan = batch_plan(len(dataset), batch_size=batch_size, seed=seed, shuffle=shuffle,
-                                drop_last=drop_last, pad=pad, start_step=start_step, num_epochs=num_epochs)
+                                drop_last=drop_last, pad=pad, start_step=start_step, num_epochs=num_epochs,
+                                num_steps=num_steps)
         next_plan = next(self._plan, None)  # validates the arguments here, in the caller's thread
         self.step = int(start_step)
         self._queue: queue.Queue = queue.Queue(maxsize=int(prefetch))
@@ -234,7 +244,7 @@ class BatchIterator:
 def batch_iterator(dataset, *, batch_size: int, seed: int, shuffle: bool = True, drop_last: bool = True,
                    pad: bool = False, prefetch: int = 2, start_step: int = 0, num_workers: int = 1,
                    num_epochs: int | None = None, transform: Callable[[dict], dict] | None = None,
-                   process_index: int = 0, process_count: int = 1) -> BatchIterator:
+                   process_index: int = 0, process_count: int = 1, num_steps: int | None = None) -> BatchIterator:
     """Seeded batches of ``dataset`` (anything with ``__len__`` and ``__getitem__(i) -> dict``).
 
     Args:
@@ -248,6 +258,8 @@ def batch_iterator(dataset, *, batch_size: int, seed: int, shuffle: bool = True,
         start_step: global step to resume at (see the module docstring).
         num_workers: threads loading the samples of one batch.
         num_epochs: stop after this many epochs (None: forever).
+        num_steps: stop after this many batches (None: no limit); with ``num_steps=1`` only the
+          batch at ``start_step`` is ever loaded.
         transform: ``sample -> sample``, applied to each sample after loading, in the workers.
         process_index, process_count: load only this process's rows (module doc).
 
@@ -257,4 +269,5 @@ def batch_iterator(dataset, *, batch_size: int, seed: int, shuffle: bool = True,
     """
     return BatchIterator(dataset, batch_size=batch_size, seed=seed, shuffle=shuffle, drop_last=drop_last, pad=pad,
                          prefetch=prefetch, start_step=start_step, num_workers=num_workers, num_epochs=num_epochs,
-                         transform=transform, process_index=process_index, process_count=process_count)
+                         transform=transform, process_index=process_index, process_count=process_count,
+                         num_steps=num_steps)

@@ -50,7 +50,6 @@ __all__ = [
     "cast_rays",
     "render_view",
     "pair_scores",
-    "pairs_from_scores",
     "write_scene",
     "reference_sample",
     "surface_samples",
@@ -658,15 +657,6 @@ def pair_scores(depths: np.ndarray, K: np.ndarray, E: np.ndarray, *, stride: int
     return scores
 
 
-def pairs_from_scores(scores: np.ndarray, max_sources: int = 10) -> list[tuple[int, list[tuple[int, float]]]]:
-    """pair.txt content: per view, the others with a positive score, best first (ties: lower id)."""
-    pairs = []
-    for i in range(len(scores)):
-        order = sorted((j for j in range(len(scores)) if j != i and scores[i, j] > 0), key=lambda j: (-scores[i, j], j))
-        pairs.append((i, [(j, float(scores[i, j])) for j in order[:max_sources]]))
-    return pairs
-
-
 # ---------------------------------------------------------------------------------------------
 # Scenes
 # ---------------------------------------------------------------------------------------------
@@ -748,7 +738,7 @@ def make_scene(config_or_seed: SceneConfig | int = 0, *, primitives=None, extrin
     scores = pair_scores(depths, K, E, stride=config.pair_stride, depth_tol=config.pair_depth_tol,
                          theta0_deg=config.pair_theta0_deg, sigma1_deg=config.pair_sigma1_deg,
                          sigma2_deg=config.pair_sigma2_deg)
-    pairs = pairs_from_scores(scores, config.max_sources)
+    pairs = io.pairs_from_scores(scores, config.max_sources)
     return Scene(images, depths, K, E, depth_range, pairs, content, light, config)
 
 

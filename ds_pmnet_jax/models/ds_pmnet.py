@@ -9,6 +9,13 @@ per scale:
     for l > 1:  t_l = sort(perturb(mu_{l-1}, E[sigma2]_{l-1}) ++ propagate(mu_{l-1}, F_l))
     mu_l, psi_l, u_l, E[sigma2]_l = ProbabilisticMatcher_l(t_l)          (stages III, IV)
 
+``psi = (alpha_1, alpha_2, sigma2)`` is the Laplace mixture of each source view and ``u`` its
+visibility (eq. 5). ``sigma2``, like ``sigma1``, is a *scale*, not a variance: the width (the
+standard deviation; Laplace scale ``b = sigma2 / sqrt(2)``) of the second Laplace component, in
+hypothesis-index units of its level (z units, where ``sigma2 = 1`` is about one hypothesis
+interval ``delta_l``; see ``ds_pmnet_jax.samplers``). ``E[sigma2]`` is its visibility-weighted
+mean over the source views, in the same units.
+
 Everything between scales (mu and E[sigma2], upsampled nearest) is detached, as in
 PatchmatchNet; the samplers themselves stay differentiable. The Table 3 ablation is the two
 switches ``propagation`` and ``perturbation`` of :class:`DSPMNetConfig`.
@@ -17,6 +24,7 @@ switches ``propagation`` and ``perturbation`` of :class:`DSPMNetConfig`.
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 import flax.linen as nn
 import jax
@@ -40,7 +48,8 @@ class DSPMNetConfig:
       m0: stratified initial hypotheses at level 1 (also sets the unit delta_l = 1/(m0 2^(l-1))).
       m1: propagated hypotheses per level (first m1 of the M plane-flow neighbours; 0 at level 1).
       m2: perturbation hypotheses per level (level 1 unused: it is initialised).
-      eps: perturbation range ``mu +- eps E[sigma2] delta_{l-1}`` per level (Table 4's {-,2,2,1}).
+      perturbation_range: the perturbation range ``eps`` of ``mu +- eps E[sigma2] delta_{l-1}``
+        per level (Table 4's {-,2,2,1}; the field was called ``eps`` before, see ``RENAMED``).
       groups: group-wise correlation groups G per level.
       num_neighbors: M, the plane-flow neighbours; base_dilation: d of the ring base pattern.
       corr_radius: R1 of the intra-view correlation; decoder_width, decoder_blocks,
@@ -63,7 +72,7 @@ class DSPMNetConfig:
         probability (False).
       propagation: ``"plane_flow"`` (P_theta) or ``"fixed"`` (the ring pattern gamma * base).
       perturbation: ``"laplace"`` (eq. 6) or ``"uniform"`` (m2 bin midpoints over
-        ``mu +- eps kappa delta_{l-1}``).
+        ``mu +- perturbation_range kappa delta_{l-1}``).
       uniform_kappa: kappa of the uniform baseline.
       confidence_radius: the confidence is the probability mass within this many hypotheses of
         the expected index at the finest scale.
@@ -82,7 +91,7 @@ class DSPMNetConfig:
     m0: int = 48
     m1: tuple = (0, 8, 8, 8)
     m2: tuple = (0, 16, 8, 8)
-    eps: tuple = (0.0, 2.0, 2.0, 1.0)
+    perturbation_range: tuple = (0.0, 2.0, 2.0, 1.0)
     groups: tuple = (8, 8, 4, 4)
     num_neighbors: int = 16
     base_dilation: int = 2
@@ -107,8 +116,11 @@ class DSPMNetConfig:
     eval_tile_size: int = 8_000_000
     matcher_layout: str = "auto"
 
+    # Old field names still read from saved configs and overrides (ds_pmnet_jax.config).
+    RENAMED: ClassVar[dict] = {"eps": "perturbation_range"}
+
     def __post_init__(self):
-        for name in ("feature_channels", "m1", "m2", "eps", "groups"):
+        for name in ("feature_channels", "m1", "m2", "perturbation_range", "groups"):
             if len(getattr(self, name)) != NUM_LEVELS:
                 raise ValueError(f"DSPMNetConfig.{name} needs one value per level (4), got {getattr(self, name)}")
         if self.propagation not in ("plane_flow", "fixed"):
@@ -214,10 +226,10 @@ class DSPMNet(nn.Module):
                 sigma_up = samplers.upsample_nearest(jax.lax.stop_gradient(e_sigma2))
                 prev_unit = cfg.unit(level - 1)
                 if cfg.perturbation == "laplace":
-                    parts = [samplers.laplace_perturbation(mu_up, sigma_up * prev_unit, cfg.eps[level - 1],
-                                                           cfg.m2[level - 1])]
+                    parts = [samplers.laplace_perturbation(mu_up, sigma_up * prev_unit,
+                                                           cfg.perturbation_range[level - 1], cfg.m2[level - 1])]
                 else:
-                    half = cfg.eps[level - 1] * cfg.uniform_kappa * prev_unit
+                    half = cfg.perturbation_range[level - 1] * cfg.uniform_kappa * prev_unit
                     parts = [samplers.uniform_perturbation(mu_up, half, cfg.m2[level - 1])]
                 m1 = cfg.m1[level - 1]
                 if m1:
@@ -231,8 +243,8 @@ class DSPMNet(nn.Module):
             matcher_kwargs = dict(groups=cfg.groups[level - 1], uncertainty_channels=cfg.uncertainty_channels,
                                   regulariser_channels=cfg.regulariser_channels,
                                   regulariser_depth_blocks=cfg.regulariser_depth_blocks, sigma1=cfg.sigma1,
-                                  radius=cfg.visibility_radius, squared=cfg.visibility_squared, min_z=cfg.min_z,
-                                  layout=cfg.matcher_layout)
+                                  visibility_radius=cfg.visibility_radius, squared=cfg.visibility_squared,
+                                  min_z=cfg.min_z, layout=cfg.matcher_layout)
             matcher_in = (feats[level - 1][:, 0], feats[level - 1][:, 1:], hyps, depth_range, K_l, E)
             volume = hyps.shape[1] * h * w
             tiles = -(-volume // cfg.eval_tile_size) if cfg.eval_tile_size > 0 else 1

@@ -369,7 +369,7 @@ class PatchMatchStage(nn.Module):
         view_weights: jax.Array | None,
         rand_init: jax.Array | None,
         train: bool = False,
-        keep: bool = False,
+        return_intermediates: bool = False,
     ) -> dict:
         """Run the stage.
 
@@ -381,11 +381,11 @@ class PatchMatchStage(nn.Module):
           depth: ``[B, h, w]`` estimate from the previous stage (None for random init).
           view_weights: ``[B, h, w, S]`` from stage 3 (None to compute them here).
           rand_init: ``[B, num_init, h, w]`` U[0, 1) draws for the random initialisation.
-          keep: also return the intermediates (offsets, hypotheses, probabilities).
+          return_intermediates: also return the intermediates (offsets, hypotheses, probabilities).
 
         Returns:
           dict with ``depths`` (one ``[B, h, w]`` per iteration), ``prob`` (last iteration,
-          ``[B, D, h, w]``), ``view_weights`` ``[B, h, w, S]`` and, with ``keep``, the
+          ``[B, D, h, w]``), ``view_weights`` ``[B, h, w, S]`` and, with ``return_intermediates``, the
           intermediates.
         """
         iterations = self._cfg("iterations")
@@ -449,7 +449,7 @@ class PatchMatchStage(nn.Module):
             depths.append(depth)
 
         out = {"depths": tuple(depths), "prob": prob, "view_weights": view_weights}
-        if keep:
+        if return_intermediates:
             debug.update(hyp_init=tuple(hyp_init), hyp_eval=tuple(hyp_eval), prob=tuple(probs))
             out["intermediates"] = debug
         return out
@@ -603,7 +603,7 @@ class PatchmatchNet(nn.Module):
             result = stages[s](
                 features[s][:, 0], features[s][:, 1:], K_s[:, 0], E[:, 0], K_s[:, 1:], E[:, 1:],
                 depth_min, depth_max, depth, view_weights, rand_init if s == 3 else None,
-                train=train, keep=return_intermediates,
+                train=train, return_intermediates=return_intermediates,
             )
             out["depths"][f"stage_{s}"] = result["depths"]
             if return_intermediates:

@@ -58,7 +58,7 @@ class FeaturePyramid(nn.Module):
             # The finest output, output(up(intra) + inner(lateral)), is linear in both terms, and the
             # bilinear upsampling commutes with a 1x1 convolution: computed as up(intra W_out) +
             # lateral (W_in W_out) + b_in W_out, it never forms the 64-channel sum at this resolution
-            # (at full resolution that sum and its 1x1 convolutions took 2/3 of the pyramid's time).
+            # (at full resolution that sum and its 1x1 convolutions were most of the pyramid's work).
             level, lateral = len(laterals) + 1, laterals[-1]
             w_in, b_in = PointwiseWeights(64, lateral.shape[-1], name=f"inner{level - 1}")()
             w_out, _ = PointwiseWeights(self.channels[level - 1], 64, use_bias=False, name=f"output{level}")()

@@ -2,10 +2,13 @@
 
 Per source view: group-wise correlation of the reference features with the source features
 warped to every per-pixel hypothesis, the uncertainty branch giving the Laplace mixture
-``psi_i = (alpha_1, alpha_2, sigma_2)`` and the eq. 5 visibility ``u_i``. The source views are
+``psi_i = (alpha_1, alpha_2, sigma_2)`` and the eq. 5 visibility ``u_i`` (``visibility`` in the
+code). ``sigma_2`` is a scale, not a variance: the standard deviation of the second Laplace
+component in hypothesis-index (z) units of the scale, like ``sigma1``. The source views are
 processed one at a time (``nn.scan`` with running sums), so peak memory does not grow with
-the number of views. The unified cost ``sum u_i S_i / (sum u_i + 1e-5)`` goes through a 3D CNN,
-a softmax over the hypotheses, and an expectation in normalised inverse depth ``t``.
+the number of views. The unified cost ``sum u_i S_i / (sum u_i + 1e-5)`` (the 1e-5 is
+``ProbabilisticMatcher.denominator_eps``) goes through a 3D CNN, a softmax over the hypotheses,
+and an expectation in normalised inverse depth ``t``.
 """
 
 from __future__ import annotations
@@ -27,10 +30,9 @@ def resolve_layout(layout: str, train: bool) -> str:
     ``"groups_last"`` for training.
 
     Both compute the same function with the same variables. Groups first (``[B, G, D, H, W]``)
-    lets XLA:CPU fuse the warp, the correlation and the uncertainty branch into a few loops:
-    the level-4 matcher at 800x600 runs 2.6x faster. Its gradient, though, compiles for much
-    longer (a training step at 128x160: 91 s against 27 s) without running faster, so training
-    keeps groups last (``[B, D, H, W, G]``) and convolutions.
+    lets XLA:CPU fuse the warp, the correlation and the uncertainty branch into a few loops,
+    so inference runs faster. Its gradient, though, compiles for much longer without running
+    faster, so training keeps groups last (``[B, D, H, W, G]``) and convolutions.
     """
     if layout not in LAYOUTS:
         raise ValueError(f"matcher layout must be one of {LAYOUTS}, got {layout!r}")
@@ -63,7 +65,7 @@ class UncertaintyBranch(nn.Module):
             x = PointwiseConv3dBnReLU(self.channels[0], name="embed0")(cost, train)
             x = PointwiseConv3dBnReLU(self.channels[1], name="embed1")(x, train)
             # Max and mean over D as elementwise chains over the D planes: one pass over the
-            # volume, where two reductions over a non-minor axis read it twice (1.5x faster).
+            # volume, where two reductions over a non-minor axis read it twice.
             planes = [x[:, :, d] for d in range(x.shape[2])]
             pooled = [functools.reduce(jnp.maximum, planes), sum(planes) / len(planes)]
             embedding = jnp.moveaxis(jnp.concatenate(pooled, axis=1), 1, -1)
@@ -80,16 +82,16 @@ class UncertaintyBranch(nn.Module):
 class SourceViewStep(nn.Module):
     """One source view's contribution, written as a scan body over the source views.
 
-    ``carry = (sum u S, sum u [B, H, W], sum u sigma2 [B, H, W])``, ``sum u S`` in the cost
-    ``layout`` (``[B, G, D, H, W]`` or ``[B, D, H, W, G]``); ``xs = (src_features [B, H, W, C],
-    K_src [B, 3, 3], E_src [B, 4, 4])``. Returns the new carry and ``(alpha [B, H, W, 2],
-    sigma2 [B, H, W], u [B, H, W])``.
+    ``carry = (sum u S, sum u [B, H, W], sum u sigma2 [B, H, W])`` with ``u`` the visibility,
+    ``sum u S`` in the cost ``layout`` (``[B, G, D, H, W]`` or ``[B, D, H, W, G]``); ``xs =
+    (src_features [B, H, W, C], K_src [B, 3, 3], E_src [B, 4, 4])``. Returns the new carry and
+    ``(alpha [B, H, W, 2], sigma2 [B, H, W], visibility [B, H, W])``. ``visibility_radius`` is R2.
     """
 
     groups: int
     uncertainty_channels: tuple[int, int] = (16, 8)
     sigma1: float = 1.0
-    radius: float = 1.0
+    visibility_radius: float = 1.0
     squared: bool = True
     min_z: float = 1e-3
     train: bool = False
@@ -101,25 +103,25 @@ class SourceViewStep(nn.Module):
         warped, _ = geometry.warp_features(src_features, depth, K_ref, E_ref, K_src, E_src, min_z=self.min_z, xnp=jnp)
         if self.layout == "groups_first":
             # Stored once: otherwise XLA fuses the gather-based correlation into each channel sum
-            # of the uncertainty branch and recomputes it there (2.5x slower at 800x600).
+            # of the uncertainty branch and recomputes it there, once per sum.
             cost = jax.lax.optimization_barrier(costs.groupwise_correlation_cf(ref_features, warped, self.groups))
         else:
             cost = costs.groupwise_correlation(ref_features, warped, self.groups)
         alpha, sigma2 = UncertaintyBranch(self.uncertainty_channels, self.sigma1, self.layout,
                                           name="uncertainty")(cost, self.train)
         sigma = jnp.stack([jnp.full_like(sigma2, self.sigma1), sigma2], axis=-1)
-        u = samplers.visibility(alpha, sigma, self.radius, squared=self.squared)
-        sum_cost, sum_u, sum_sigma = carry
-        carry = (sum_cost + _per_pixel(u, self.layout) * cost, sum_u + u, sum_sigma + u * sigma2)
-        return carry, (alpha, sigma2, u)
+        vis = samplers.visibility(alpha, sigma, self.visibility_radius, squared=self.squared)
+        sum_cost, sum_vis, sum_sigma = carry
+        carry = (sum_cost + _per_pixel(vis, self.layout) * cost, sum_vis + vis, sum_sigma + vis * sigma2)
+        return carry, (alpha, sigma2, vis)
 
 
 class Regulariser(nn.Module):
     """3D CNN over the unified cost: Conv3d 3x3x3 ``G -> c`` (BN, ReLU), ``c -> c`` (BN, ReLU),
     ``c -> 1``. ``[B, D, H, W, G] -> [B, D, H, W]`` logits. ``depth_blocks`` are the three
-    layers' ``Conv3d.depth_block``: the same function, a speed setting. At 800x600 with D = 16
-    and G = 4 this network took 1.06 s with ``(2, 4, 16)`` and 1.83 s with ``(1, 1, 1)``; a
-    DS-PMNet training step at 128x160 compiled in 42 s instead of 29 s and ran no faster."""
+    layers' ``Conv3d.depth_block``: the same function, a speed setting. With these few channels,
+    blocks of planes make inference faster, but in a training step they only lengthen the
+    compilation (the step runs no faster), so training uses ``(1, 1, 1)``."""
 
     channels: int = 8
     depth_blocks: tuple[int, int, int] = (1, 1, 1)
@@ -145,7 +147,8 @@ class ProbabilisticMatcher(nn.Module):
 
     ``layout`` picks how the cost volumes are computed (:func:`resolve_layout`; the same
     function and variables either way). ``regulariser_depth_blocks`` are the regulariser's
-    ``depth_blocks`` for inference; training uses ``(1, 1, 1)``.
+    ``depth_blocks`` for inference; training uses ``(1, 1, 1)``. ``visibility_radius`` is R2;
+    ``denominator_eps`` keeps the two visibility-weighted means finite where ``sum u_i`` is 0.
     """
 
     groups: int
@@ -153,10 +156,10 @@ class ProbabilisticMatcher(nn.Module):
     regulariser_channels: int = 8
     regulariser_depth_blocks: tuple[int, int, int] = (1, 1, 1)
     sigma1: float = 1.0
-    radius: float = 1.0
+    visibility_radius: float = 1.0
     squared: bool = True
     min_z: float = 1e-3
-    eps: float = 1e-5
+    denominator_eps: float = 1e-5
     layout: str = "auto"
 
     @nn.compact
@@ -181,18 +184,20 @@ class ProbabilisticMatcher(nn.Module):
             unroll=src_features.shape[1] if carry_stats else 1,
         )
         layout = resolve_layout(self.layout, train)
-        step = scan(self.groups, self.uncertainty_channels, self.sigma1, self.radius, self.squared, self.min_z,
-                    train, layout, name="views")
+        step = scan(self.groups, self.uncertainty_channels, self.sigma1, self.visibility_radius, self.squared,
+                    self.min_z, train, layout, name="views")
         dtype = ref_features.dtype
-        first = layout == "groups_first"
-        volume = (batch, self.groups, num_hyp, height, width) if first else (batch, num_hyp, height, width, self.groups)
+        groups_first = layout == "groups_first"
+        volume = ((batch, self.groups, num_hyp, height, width) if groups_first
+                  else (batch, num_hyp, height, width, self.groups))
         carry = (jnp.zeros(volume, dtype), jnp.zeros((batch, height, width), dtype),
                  jnp.zeros((batch, height, width), dtype))
         xs = (jnp.swapaxes(src_features, 0, 1), jnp.swapaxes(K[:, 1:], 0, 1), jnp.swapaxes(E[:, 1:], 0, 1))
-        (sum_cost, sum_u, sum_sigma), (alpha, sigma2, u) = step(carry, xs, ref_features, depth, K[:, 0], E[:, 0])
-        cost = sum_cost / (_per_pixel(sum_u, layout) + self.eps)
-        cost = jnp.moveaxis(cost, 1, -1) if first else cost  # the regulariser's convs are channels last
-        e_sigma2 = sum_sigma / (sum_u + self.eps)
+        (sum_cost, sum_vis, sum_sigma), (alpha, sigma2, vis) = step(carry, xs, ref_features, depth, K[:, 0],
+                                                                     E[:, 0])
+        cost = sum_cost / (_per_pixel(sum_vis, layout) + self.denominator_eps)
+        cost = jnp.moveaxis(cost, 1, -1) if groups_first else cost  # the regulariser's convs are channels last
+        e_sigma2 = sum_sigma / (sum_vis + self.denominator_eps)
         blocks = (1, 1, 1) if train else tuple(self.regulariser_depth_blocks)
         logits = Regulariser(self.regulariser_channels, depth_blocks=blocks, name="regulariser")(cost, train)
         prob = jax.nn.softmax(logits, axis=1)
@@ -201,7 +206,7 @@ class ProbabilisticMatcher(nn.Module):
             "prob": prob,
             "alpha": jnp.swapaxes(alpha, 0, 1),
             "sigma2": jnp.swapaxes(sigma2, 0, 1),
-            "visibility": jnp.swapaxes(u, 0, 1),
+            "visibility": jnp.swapaxes(vis, 0, 1),
             "e_sigma2": e_sigma2,
         }
 

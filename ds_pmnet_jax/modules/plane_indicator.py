@@ -104,8 +104,9 @@ class PlaneIndicator(nn.Module):
       upsampled to level l, ``F_l[p] = G[p] + R_l[p + G[p]]``, where the single 2-channel
       residual field ``R_l = predictor_r(D(C_l ++ G))`` is read bilinearly (border clamp) at each
       neighbour position.
-    * ``C_l`` is the intra-view correlation (eq. 2) with radius ``R1``; the trunk ``D`` is
-      shared across levels, which is why level 1 is given the base pattern as its flow input.
+    * ``C_l`` is the intra-view correlation (eq. 2) with radius ``R1`` (``corr_radius``); the
+      trunk ``D`` is shared across levels, which is why level 1 is given the base pattern as its
+      flow input.
       ``decoder_norm`` (``PlaneFlowDecoder.norm``): one BatchNorm per level (default) or one
       shared by the three levels.
     * Both predictors are zero-initialised, so an untrained model samples exactly the fixed
@@ -114,7 +115,7 @@ class PlaneIndicator(nn.Module):
 
     num_neighbors: int = 16
     base_dilation: int = 2
-    radius: int = 4
+    corr_radius: int = 4
     width: int = 32
     num_blocks: int = 4
     negative_slope: float = 0.1
@@ -133,7 +134,7 @@ class PlaneIndicator(nn.Module):
         phi1 = ref_features[0]
         b, h, w, _ = phi1.shape
         base = fixed_flow(pattern, b, h, w, 1)
-        corr = costs.intra_view_correlation(phi1, self.radius)
+        corr = costs.intra_view_correlation(phi1, self.corr_radius)
         hidden = trunk(jnp.concatenate([corr, _to_channels(base)], axis=-1), train, 1)
         pred = conv(2 * self.num_neighbors, 3, kernel_init=zeros, name="predictor_coarse")(hidden)
         flows = [base + _from_channels(pred)]
@@ -141,7 +142,7 @@ class PlaneIndicator(nn.Module):
         for level, phi in ((2, ref_features[1]), (3, ref_features[2])):
             gamma = 2 ** (level - 1)
             guide = gamma * upsample_flow(flows[0], gamma, self.flow_upsample)  # [B, M, H, W, 2]
-            corr = costs.intra_view_correlation(phi, self.radius)
+            corr = costs.intra_view_correlation(phi, self.corr_radius)
             hidden = trunk(jnp.concatenate([corr, _to_channels(guide)], axis=-1), train, level)
             flows.append(samplers.decode_plane_flow(guide, residual_head(hidden)))
         return tuple(flows)
