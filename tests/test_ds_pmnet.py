@@ -413,8 +413,8 @@ def test_a_hundred_adam_steps_cut_the_depth_error_fivefold(name):
     opt_state = opt.init(params)
     before = float(mae(params, stats))
     base = jax.random.key(0)
-    # The MAE falls by 8-13x between steps 50 and 75 and by 11-16x by step 100 (both rows,
-    # measured on an AVX2 CPU), so 100 steps leave a wide margin over the 5x asked here.
+    # On both rows the error falls steeply well before step 100, so 100 steps leave a margin
+    # over the 5x asked here.
     for i in range(100):
         params, stats, opt_state, loss = step(params, stats, opt_state, jax.random.fold_in(base, i))
     after = float(mae(params, stats))
