@@ -2,7 +2,7 @@
 
     python benchmarks/bench_dtu_fused_cloud.py [--out DIR] [--keep]
 
-Runs ``evaluate.py`` with the converted paper weights (``configs/patchmatchnet_dtu.py``: 800x600,
+Runs ``evaluate.py`` with the converted paper weights (``configs/patchmatchnet_dtu_eval.py``: 800x600,
 5 views, the official DTU fusion with all 10 pair.txt sources, photo 0.8, 3 consistent) and the
 official run's own random draws (``draws=official_eval``) on all 49 views of
 ``../shared/data/dtu_scan24``, then compares with ``../shared/reference/patchmatchnet``:
@@ -56,8 +56,9 @@ def main(argv=None) -> int:
         if not (ckpt / "variables").exists() and convert.main([str(REFERENCE / "model_000007.ckpt"), str(ckpt)]):
             return 2
         start = time.perf_counter()
-        rc = evaluate.main(["--config", str(REPO_ROOT / "configs" / "patchmatchnet_dtu.py"), "--checkpoint", str(ckpt),
-                            "--scene", str(scene), "--out", str(root / "out"), "--overwrite", "draws=official_eval"])
+        rc = evaluate.main(["--config", str(REPO_ROOT / "configs" / "patchmatchnet_dtu_eval.py"),
+                            "--checkpoint", str(ckpt), "--scene", str(scene), "--out", str(root / "out"),
+                            "--overwrite", "draws=official_eval"])
         elapsed = time.perf_counter() - start
         if rc != 0:
             print(f"evaluate.py exited {rc}", file=sys.stderr)

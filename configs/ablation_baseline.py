@@ -1,10 +1,11 @@
-"""Table 3 ablation on synthetic data, the baseline: Gipuma-style fixed sampling, i.e. the fixed ring propagation
+"""Table 3 ablation on the synthetic testbed, the baseline: Gipuma-style fixed sampling, i.e. the fixed ring propagation
 and uniform perturbation.
 
-configs/synthetic_cpu.py with only ``model.propagation=fixed`` and ``model.perturbation=uniform``
+configs/synthetic_testbed.py with only ``model.propagation=fixed`` and ``model.perturbation=uniform``
 set; the four ablation configs differ in nothing else.
 
-    python train.py --config configs/ablation_baseline.py --workdir runs/ablation_baseline
+    python train.py --config configs/ablation_baseline.py --workdir runs/ablation_baseline_seed0 \
+        data.root=runs/testbed_data train.init_from=ckpt/pmnet_paper seed=0
 """
 
 import pathlib
@@ -14,5 +15,5 @@ from ds_pmnet_jax.experiment import ExperimentConfig
 
 
 def get_config() -> ExperimentConfig:
-    return load_config(pathlib.Path(__file__).with_name("synthetic_cpu.py"),
+    return load_config(pathlib.Path(__file__).with_name("synthetic_testbed.py"),
                        ["model.propagation=fixed", "model.perturbation=uniform"])

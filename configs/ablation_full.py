@@ -1,10 +1,11 @@
-"""Table 3 ablation on synthetic data, both: plane-flow propagation and Laplace-mixture perturbation (the full
-DS-PMNet, the same as configs/synthetic_cpu.py).
+"""Table 3 ablation on the synthetic testbed, both: plane-flow propagation and Laplace-mixture perturbation (the full
+DS-PMNet, the same as configs/synthetic_testbed.py).
 
-configs/synthetic_cpu.py with only ``model.propagation=plane_flow`` and ``model.perturbation=laplace``
+configs/synthetic_testbed.py with only ``model.propagation=plane_flow`` and ``model.perturbation=laplace``
 set; the four ablation configs differ in nothing else.
 
-    python train.py --config configs/ablation_full.py --workdir runs/ablation_full
+    python train.py --config configs/ablation_full.py --workdir runs/ablation_full_seed0 \
+        data.root=runs/testbed_data train.init_from=ckpt/pmnet_paper seed=0
 """
 
 import pathlib
@@ -14,5 +15,5 @@ from ds_pmnet_jax.experiment import ExperimentConfig
 
 
 def get_config() -> ExperimentConfig:
-    return load_config(pathlib.Path(__file__).with_name("synthetic_cpu.py"),
+    return load_config(pathlib.Path(__file__).with_name("synthetic_testbed.py"),
                        ["model.propagation=plane_flow", "model.perturbation=laplace"])

@@ -1,9 +1,10 @@
-"""Table 3 ablation on synthetic data, +M_theta: fixed ring propagation, Laplace-mixture perturbation (eq. 6).
+"""Table 3 ablation on the synthetic testbed, +M_theta: fixed ring propagation, Laplace-mixture perturbation (eq. 6).
 
-configs/synthetic_cpu.py with only ``model.propagation=fixed`` and ``model.perturbation=laplace``
+configs/synthetic_testbed.py with only ``model.propagation=fixed`` and ``model.perturbation=laplace``
 set; the four ablation configs differ in nothing else.
 
-    python train.py --config configs/ablation_matcher.py --workdir runs/ablation_matcher
+    python train.py --config configs/ablation_matcher.py --workdir runs/ablation_matcher_seed0 \
+        data.root=runs/testbed_data train.init_from=ckpt/pmnet_paper seed=0
 """
 
 import pathlib
@@ -13,5 +14,5 @@ from ds_pmnet_jax.experiment import ExperimentConfig
 
 
 def get_config() -> ExperimentConfig:
-    return load_config(pathlib.Path(__file__).with_name("synthetic_cpu.py"),
+    return load_config(pathlib.Path(__file__).with_name("synthetic_testbed.py"),
                        ["model.propagation=fixed", "model.perturbation=laplace"])

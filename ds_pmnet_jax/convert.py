@@ -3,7 +3,7 @@
 Usage::
 
     python -m ds_pmnet_jax.convert ../shared/reference/patchmatchnet/model_000007.ckpt ckpt/pmnet_paper \\
-        [--config configs/patchmatchnet_dtu.py] [model.official_sampling=True ...] [--overwrite]
+        [--config configs/patchmatchnet_dtu_eval.py] [model.official_sampling=True ...] [--overwrite]
 
 Input: a ``torch.save`` file in either format (legacy pickle such as ``model_000007.ckpt`` or
 zip such as ``params_000007.ckpt``), read by :mod:`ds_pmnet_jax.torch_ckpt`; the state dict is

@@ -1,7 +1,9 @@
-"""Matching costs as explicit einsums (pure JAX, no Flax).
+"""Matching costs as explicit einsums, and their weighted aggregation over source views (pure
+JAX, no Flax).
 
-Feature maps are channels-last ``[B, H, W, C]``; cost volumes ``[B, D, H, W, G]``, or
-``[B, G, D, H, W]`` (groups first) where a name ends in ``_cf``.
+Feature maps are channels-last ``[B, H, W, C]``; cost volumes ``[B, D, H, W, G]``
+(``layout="groups_last"``), or ``[B, G, D, H, W]`` (``layout="groups_first"``, and where a
+name ends in ``_cf``).
 """
 
 from __future__ import annotations
@@ -10,6 +12,8 @@ import functools
 
 import jax
 import jax.numpy as jnp
+
+from ds_pmnet_jax import geometry
 
 
 def groupwise_correlation(ref: jax.Array, warped: jax.Array, groups: int) -> jax.Array:
@@ -47,6 +51,75 @@ def groupwise_correlation_cf(ref: jax.Array, warped: jax.Array, groups: int) -> 
     ref = ref[:, None]
     return jnp.stack([sum(ref[..., c] * warped[..., c] for c in range(g * per, (g + 1) * per)) / per
                       for g in range(groups)], axis=1)
+
+
+def per_pixel(x: jax.Array, layout: str) -> jax.Array:
+    """A per-pixel map ``[B, H, W]`` shaped to broadcast against a cost volume in ``layout``:
+    ``[B, 1, 1, H, W]`` groups first, ``[B, 1, H, W, 1]`` groups last."""
+    return x[:, None, None] if layout == "groups_first" else x[:, None, :, :, None]
+
+
+def view_correlation(ref_features: jax.Array, src_features: jax.Array, depth: jax.Array, K_ref: jax.Array,
+                     E_ref: jax.Array, K_src: jax.Array, E_src: jax.Array, groups: int, *,
+                     layout: str = "groups_last", min_z: float = 1e-3) -> jax.Array:
+    """One source view's matching cost: its features warped to every per-pixel hypothesis
+    (``geometry.warp_features``, zeros outside its image) and correlated group-wise with the
+    reference.
+
+    Args:
+      ref_features: ``[B, H, W, C]``; src_features: ``[B, H_s, W_s, C]``.
+      depth: ``[B, D, H, W]`` hypotheses (depths along the reference z axis).
+      K_ref, K_src: ``[B, 3, 3]`` at the two maps' resolutions; E_ref, E_src: ``[B, 4, 4]``
+        world->camera.
+      groups: G; layout: ``"groups_last"`` or ``"groups_first"``; min_z: the warp's validity
+        threshold on the source depth.
+
+    Returns:
+      ``[B, D, H, W, G]`` (groups last) or ``[B, G, D, H, W]`` (groups first).
+    """
+    warped, _ = geometry.warp_features(src_features, depth, K_ref, E_ref, K_src, E_src, min_z=min_z, xnp=jnp)
+    if layout == "groups_first":
+        # Stored once: otherwise XLA fuses the gather-based correlation into each channel sum
+        # of what reads it (DS-PMNet's uncertainty branch) and recomputes it there, once per sum.
+        return jax.lax.optimization_barrier(groupwise_correlation_cf(ref_features, warped, groups))
+    return groupwise_correlation(ref_features, warped, groups)
+
+
+def add_weighted_view(carry, ref_features, src_features, depth, K_ref, E_ref, K_src, E_src, groups: int,
+                      weight_net, *, layout: str = "groups_last", min_z: float = 1e-3):
+    """One source view of the view-weighted cost ``sum_i w_i S_i / (sum_i w_i + eps)``: the body
+    of both models' loops over the source views (DS-PMNet's ``nn.scan``, PatchmatchNet's
+    Python loop).
+
+    Args:
+      carry: ``(sum_i w_i S_i, sum_i w_i [B, H, W])`` so far; ``(0.0, 0.0)`` (or zeros) before
+        the first view.
+      ref_features, src_features, depth, K_ref, E_ref, K_src, E_src, groups, layout, min_z:
+        as for :func:`view_correlation`, which gives ``S_i``.
+      weight_net: ``S_i -> (w_i [B, H, W], aux)``, the view-weight net (DS-PMNet's visibility,
+        PatchmatchNet's pixel-wise weight or its stored weights); ``aux`` is passed through.
+
+    Returns:
+      ``(new carry, (w_i, aux))``; :func:`weighted_view_mean` of the last carry is the cost.
+    """
+    cost = view_correlation(ref_features, src_features, depth, K_ref, E_ref, K_src, E_src, groups, layout=layout,
+                            min_z=min_z)
+    weight, aux = weight_net(cost)
+    sum_cost, sum_weight = carry
+    return (sum_cost + per_pixel(weight, layout) * cost, sum_weight + weight), (weight, aux)
+
+
+def weighted_view_mean(carry, eps: float, layout: str = "groups_last") -> jax.Array:
+    """``sum_i w_i S_i / (sum_i w_i + eps)`` from the carry of :func:`add_weighted_view`.
+
+    ``eps`` keeps the mean finite where every weight is 0 (DS-PMNet: 1e-5); with ``eps = 0``
+    the sum is divided by as it is, as in the official PatchmatchNet (paper version).
+    """
+    sum_cost, sum_weight = carry
+    denominator = per_pixel(sum_weight, layout)
+    if eps:
+        denominator = denominator + eps
+    return sum_cost / denominator
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(1,))

@@ -2,7 +2,7 @@
 
 Usage (the top-level ``evaluate.py`` calls :func:`main`)::
 
-    python evaluate.py --config configs/patchmatchnet_dtu.py --checkpoint ckpt/pmnet_paper \\
+    python evaluate.py --config configs/patchmatchnet_dtu_eval.py --checkpoint ckpt/pmnet_paper \\
         --scene ../shared/data/dtu_scan24 --out outputs/eval [--num-views 5 --height 600 --width 800] \\
         [fusion.photo_threshold=0.6 ...]
     python evaluate.py --config ... --init random --root DATA --scenes scan1,scan4 --out OUT

@@ -17,12 +17,13 @@ test layout (``images/``, ``cams/``, ``pair.txt``, optional ``depth_gt/`` and ``
                                   error only where depth_gt/ holds a readable map
 
 ``cams/`` and ``images/`` make the output folder self-contained for fusion (as the official
-PatchmatchNet eval.py does). Views are read like TestFolderDataset reads them (same resize /
-centre-crop rules, the reference plus the first ``num_views - 1`` pair.txt sources), with
-failure isolation: an unreadable source view is replaced by the next listed one (noted in the
-report); a view whose own image, camera or object mask is unusable, or whose forward fails, is
-reported with the file and the message, and the run goes on; a damaged ``depth_gt`` map is
-reported and only the GT-dependent outputs are left out.
+PatchmatchNet eval.py does). Views are read by :class:`ds_pmnet_jax.data.layouts.SceneReader`,
+with TestFolderDataset's functions (the same resize / centre-crop rules, the reference plus the
+first ``num_views - 1`` pair.txt sources), and with failure isolation: an unreadable source view
+is replaced by the next listed one (noted in the report); a view whose own image, camera or
+object mask is unusable, or whose forward fails, is reported with the file and the message, and
+the run goes on; a damaged ``depth_gt`` map is reported and only the GT-dependent outputs are
+left out.
 
 Resumable: a view whose network outputs (PFMs, cam, image) all exist is not run again; missing
 pictures of such a view are rendered from the files on disk, without a forward. With
@@ -52,6 +53,7 @@ from tqdm.auto import tqdm
 from ds_pmnet_jax import config as config_lib
 from ds_pmnet_jax import viz
 from ds_pmnet_jax.data import io, layouts
+from ds_pmnet_jax.data.layouts import SceneReader, ViewError
 from ds_pmnet_jax.models.ds_pmnet import DSPMNet, DSPMNetConfig
 from ds_pmnet_jax.models.inputs import placeholder_inputs
 from ds_pmnet_jax.models.patchmatchnet import PatchmatchNet, PatchmatchNetConfig
@@ -164,7 +166,7 @@ def init_variables(model_config, key: jax.Array) -> dict:
 
 
 # ---------------------------------------------------------------------------------------------
-# Reading a scene view by view, with failure isolation
+# Views that failed (the scene is read by layouts.SceneReader)
 # ---------------------------------------------------------------------------------------------
 
 
@@ -188,258 +190,6 @@ class ViewFailure:
     def __str__(self) -> str:
         where = "scene" if self.view_id is None else f"view {self.view_id}"
         return f"{where} [{self.stage}] {self.file}: {self.message}"
-
-
-class ViewError(Exception):
-    """A view's input is unusable: ``file`` is the file being read, ``message`` why."""
-
-    def __init__(self, file, message: str):
-        super().__init__(message)
-        self.file = os.fspath(file)
-        self.message = message
-
-
-def _guard(file, fn, *args, **kwargs):
-    """Run a reader; any failure becomes a ``ViewError`` naming ``file``."""
-    try:
-        return fn(*args, **kwargs)
-    except FileNotFoundError as e:
-        raise ViewError(file, f"file missing ({e.strerror})") from e
-    except Exception as e:  # readers raise ValueError; cv2/OS errors are caught the same way
-        message = str(e) if isinstance(e, ValueError) else f"{type(e).__name__}: {e}"
-        prefix = f"{os.fspath(file)}: "  # the readers name the file themselves; ViewError names it once
-        raise ViewError(file, message[len(prefix):] if message.startswith(prefix) else message) from e
-
-
-@dataclasses.dataclass(frozen=True)
-class _View:
-    image: np.ndarray  # uint8 [H, W, 3] as stored
-    K: np.ndarray  # [3, 3] float64 for the stored image
-    E: np.ndarray  # [4, 4] float64
-    depth_range: tuple[float, float]
-
-
-class SceneReader:
-    """One scene folder in the test layout, read view by view (see the module docstring).
-
-    Args:
-      scene_dir: the folder holding ``pair.txt``.
-      num_views: V, reference included.
-      height, width: resize every view to this size (multiples of 8), or None to keep the size
-        and centre-crop to a multiple of 8 (TestFolderDataset's rules).
-      cams_dir, images_dir, num_depth, half_pixel, depth_line: as for TestFolderDataset
-        (``depth_line``: the two-number cam depth line's reading, ``"auto"``, ``"min_max"`` or
-        ``"min_interval"``).
-      digests: a ``{(path, mtime, size): SHA-256}`` memo to share with the other readers of one
-        run (the pre-run check of ``made_by`` records and the run itself), so each input file is
-        hashed once; a new one when None.
-
-    Raises:
-      ValueError: no such folder, an unreadable ``pair.txt`` (the whole scene is unusable), or an
-        unknown ``depth_line``.
-    """
-
-    def __init__(self, scene_dir, *, num_views: int, height: int | None = None, width: int | None = None,
-                 cams_dir: str = "cams", images_dir: str = "images", num_depth: int = 192,
-                 half_pixel: bool = False, multiple: int = 8, views=None, depth_line: str = "auto",
-                 digests: dict | None = None):
-        self.depth_line = io.check_depth_line(depth_line)
-        self.scene_dir = pathlib.Path(scene_dir)
-        if not self.scene_dir.is_dir():
-            raise ValueError(f"{self.scene_dir}: not a folder")
-        if num_views < 1:
-            raise ValueError(f"num_views must be >= 1, got {num_views}")
-        layouts.check_target_size(height, width, multiple)
-        self.name = self.scene_dir.name
-        self.num_views, self.height, self.width = int(num_views), height, width
-        self.cams_dir, self.images_dir = cams_dir, images_dir
-        self.num_depth, self.half_pixel, self.multiple = int(num_depth), bool(half_pixel), int(multiple)
-        if not (self.scene_dir / "pair.txt").is_file():
-            raise ValueError(f"{self.scene_dir / 'pair.txt'}: not found (not a scene folder)")
-        self.pairs = io.read_pair(self.scene_dir / "pair.txt")
-        self.sources = {int(ref): [int(s) for s, _ in src] for ref, src in self.pairs}
-        self._refs = None
-        if views:
-            unknown = sorted(set(int(v) for v in views) - set(self.sources))
-            if unknown:
-                raise ValueError(f"{self.scene_dir / 'pair.txt'}: no reference view {unknown} "
-                                 f"(it lists {len(self.sources)} views)")
-            wanted = set(int(v) for v in views)
-            self._refs = [int(ref) for ref, _ in self.pairs if int(ref) in wanted]
-        self._bad: dict[int, ViewError] = {}  # views found unusable in this run, with the reason
-        # A source file feeds up to num_views views' records, and a rerun checks those records
-        # before it records again: one hash per file and run.
-        self._digests = {} if digests is None else digests
-
-    @property
-    def view_ids(self) -> list[int]:
-        """Reference view ids in pair.txt order (only those of ``views`` when it was given)."""
-        return list(self._refs) if self._refs is not None else [int(ref) for ref, _ in self.pairs]
-
-    def file_digest(self, path: pathlib.Path) -> str:
-        """SHA-256 (hex) of a file of the scene, hashed once per run while it is unchanged."""
-        stat = path.stat()
-        key = (str(path), stat.st_mtime_ns, stat.st_size)
-        if key not in self._digests:
-            self._digests[key] = hashlib.sha256(path.read_bytes()).hexdigest()
-        return self._digests[key]
-
-    def image_path(self, vid: int) -> pathlib.Path:
-        folder = self.scene_dir / self.images_dir
-        found = layouts.find_image(folder, f"{vid:08d}")
-        if found is None:
-            raise ViewError(folder / f"{vid:08d}.jpg", "image missing (no .jpg, .png or .jpeg)")
-        return found
-
-    def gt_path(self, vid: int) -> pathlib.Path:
-        return self.scene_dir / "depth_gt" / f"{vid:08d}.pfm"
-
-    def mask_path(self, vid: int) -> pathlib.Path:
-        return self.scene_dir / "masks" / f"{vid:08d}.png"
-
-    def _view(self, vid: int) -> _View:
-        if vid in self._bad:
-            raise self._bad[vid]
-        try:
-            cam_path = self.scene_dir / self.cams_dir / f"{vid:08d}_cam.txt"
-            if not cam_path.is_file():
-                raise ViewError(cam_path, "camera file missing")
-            cam = _guard(cam_path, io.read_cam, cam_path, num_depth=self.num_depth, convention=self.depth_line)
-            path = self.image_path(vid)
-            image = _guard(path, io.read_image, path)
-        except ViewError as e:
-            self._bad[vid] = e
-            raise
-        return _View(image, cam.intrinsic, cam.extrinsic, (cam.depth_min, cam.depth_max))
-
-    def _prepare(self, image_shape: tuple[int, int], ref_id: int) -> Callable[[np.ndarray], np.ndarray]:
-        """How a ``[H0, W0]`` map of the reference (GT, mask) is brought to the network's size:
-        a nearest resize to ``(height, width)``, or TestFolderDataset's centre crop."""
-        if self.height is not None:
-            return lambda a: layouts.resize_nearest(a, self.height, self.width, half_pixel=self.half_pixel)
-        try:
-            top, left, h, w = layouts.centre_crop_box(*image_shape, self.multiple)
-        except ValueError as e:
-            raise ViewError(self.image_path(ref_id), str(e)) from None
-        return lambda a: np.asarray(a)[top : top + h, left : left + w]
-
-    def _geometry(self, images: list[np.ndarray], K: np.ndarray, view_ids: list[int]):
-        """Resize or centre-crop every view like TestFolderDataset: ``(images [V, H, W, 3] uint8,
-        K [V, 3, 3])``; ``view_ids[0]`` is the reference."""
-        ref_id = view_ids[0]
-        if self.height is not None:
-            stacked, K, _ = layouts.resize_views(images, K, None, self.height, self.width, half_pixel=self.half_pixel)
-            return stacked, K
-        for vid, im in zip(view_ids[1:], images[1:]):
-            if im.shape[:2] != images[0].shape[:2]:
-                (h, w), (h0, w0) = im.shape[:2], images[0].shape[:2]
-                raise ViewError(self.image_path(vid), f"source view {vid} is {w}x{h}, the reference {ref_id} "
-                                f"{w0}x{h0}; views of different sizes need height and width (a resize)")
-        stacked = np.stack(images)
-        try:
-            top, left, h, w = layouts.centre_crop_box(*stacked.shape[1:3], self.multiple)
-        except ValueError as e:
-            raise ViewError(self.image_path(ref_id), str(e)) from None
-        stacked, K, _ = layouts.crop_views(stacked, K, None, top, left, h, w)
-        return stacked, K
-
-    def _image_shape(self, ref_id: int, image_shape) -> tuple[int, int]:
-        return tuple(image_shape) if image_shape is not None else self._view(ref_id).image.shape[:2]
-
-    def depth_gt(self, ref_id: int, image_shape: tuple[int, int] | None = None) -> np.ndarray | None:
-        """The reference's GT depth at the network's size, ``[H, W]`` float32 with 0 = invalid,
-        or None without a ``depth_gt`` file.
-
-        ``image_shape`` is the stored reference image's ``(H0, W0)`` (read from the image when
-        not given). Raises ``ViewError`` naming the file when it is unreadable, has more than one
-        channel, or differs in size from the image.
-        """
-        depth = self._reference_map(self.gt_path(ref_id), ref_id, image_shape, io.read_pfm,
-                                    "GT depth", " (one channel expected)")
-        return None if depth is None else layouts.clean_depth(depth)
-
-    def object_mask(self, ref_id: int, image_shape: tuple[int, int] | None = None) -> np.ndarray | None:
-        """The reference's ``masks/`` object mask (``> 127`` is object) at the network's size,
-        ``[H, W]`` bool, or None without one. Raises ``ViewError`` like :meth:`depth_gt`."""
-        mask = self._reference_map(self.mask_path(ref_id), ref_id, image_shape, layouts.read_mask_png, "mask")
-        return None if mask is None else np.asarray(mask, bool)
-
-    def _reference_map(self, path: pathlib.Path, ref_id: int, image_shape, read, what: str, hint: str = ""):
-        """``read(path)`` brought to the network's size as the reference image is (None without
-        the file); a size other than the stored image's is a ``ViewError`` naming the file."""
-        if not path.is_file():
-            return None
-        image_shape = self._image_shape(ref_id, image_shape)
-        value = _guard(path, read, path)
-        if value.shape != image_shape:
-            raise ViewError(path, f"{what} is {value.shape}, the image is {image_shape}{hint}")
-        return self._prepare(image_shape, ref_id)(value)
-
-    def usable_sources(self, ref_id: int, notes: list[str] | None = None) -> list[int]:
-        """The first ``num_views - 1`` usable pair.txt sources of ``ref_id`` (unusable ones are
-        skipped and noted; too few usable ones repeat cyclically, best first)."""
-        need = self.num_views - 1
-        if need == 0:
-            return []
-        listed = self.sources.get(ref_id, [])
-        if not listed:
-            raise ViewError(self.scene_dir / "pair.txt", f"view {ref_id} has no source views in pair.txt")
-        usable = []
-        for sid in listed:
-            if len(usable) == need:
-                break
-            try:
-                self._view(sid)
-            except ViewError as e:
-                if notes is not None:
-                    notes.append(f"view {ref_id}: source {sid} skipped ({e.file}: {e.message})")
-                continue
-            usable.append(sid)
-        if not usable:
-            raise ViewError(self.scene_dir / "pair.txt", f"view {ref_id}: none of its sources {listed} is usable")
-        return [usable[i % len(usable)] for i in range(need)]
-
-    def load(self, ref_id: int, notes: list[str] | None = None) -> dict:
-        """The sample of ``ref_id`` (TestFolderDataset's keys and shapes, plus ``gt_error``).
-
-        ``gt_error`` is None, or the ``ViewError`` of an unreadable ``depth_gt`` map (then
-        ``depth_gt`` is all 0 and ``mask`` all False). Raises ``ViewError`` for an unusable view.
-        """
-        ref = self._view(ref_id)
-        view_ids = [ref_id] + self.usable_sources(ref_id, notes)
-        views = [ref] + [self._view(v) for v in view_ids[1:]]
-        K = np.stack([v.K for v in views]).astype(np.float64)
-        E = np.stack([v.E for v in views]).astype(np.float64)
-        stacked, K = self._geometry([v.image for v in views], K, view_ids)
-        H, W = stacked.shape[1:3]
-        dmin, dmax = ref.depth_range
-        object_mask = self.object_mask(ref_id, ref.image.shape[:2])
-        depth_gt, gt_error = None, None
-        try:
-            depth_gt = self.depth_gt(ref_id, ref.image.shape[:2])
-        except ViewError as e:  # only the GT-dependent outputs are lost
-            gt_error = e
-        if depth_gt is None:
-            depth_gt = np.zeros((H, W), np.float32)
-        mask = layouts.depth_in_range(depth_gt, dmin, dmax)
-        return {
-            "images": stacked.astype(np.float32) / np.float32(255.0),
-            "image_uint8": stacked[0],
-            "K": K.astype(np.float32),
-            "E": E.astype(np.float32),
-            "depth_range": np.array([dmin, dmax], np.float32),
-            "depth_gt": depth_gt,
-            "mask": mask,
-            "object_mask": object_mask,
-            "view_ids": np.array(view_ids, np.int32),
-            # The reference camera in full precision, for the cam file written with the maps.
-            "ref_K64": K[0].copy(),
-            "ref_E64": E[0].copy(),
-            "ref_depth_range64": (float(dmin), float(dmax)),
-            "scene": self.name,
-            "ref_id": int(ref_id),
-            "gt_error": gt_error,
-        }
 
 
 # ---------------------------------------------------------------------------------------------
@@ -810,9 +560,9 @@ def _render_missing_pictures(reader: SceneReader, vid: int, paths: dict, outputs
     if all(paths[f"picture_{n}"].is_file() for n in names) and not want_error:
         return
     try:
-        maps = {n: _guard(paths[n], io.read_pfm, paths[n]) for n in names}
+        maps = {n: layouts.guard(paths[n], io.read_pfm, paths[n]) for n in names}
         # Output cams are always written as DEPTH_MIN DEPTH_MAX (_write_view), whatever the scene's form.
-        cam = _guard(paths["cam"], io.read_cam, paths["cam"], convention="min_max")
+        cam = layouts.guard(paths["cam"], io.read_cam, paths["cam"], convention="min_max")
     except ViewError as e:
         report.failures.append(ViewFailure(vid, "load", e.file, e.message))
         return

@@ -339,6 +339,28 @@ class PointwiseConv3dBnReLU(nn.Module):
         return jnp.stack([nn.relu(p) for p in planes], axis=1)
 
 
+def pointwise_chain(x: jax.Array, channels: Sequence[int], names: Sequence[str], train: bool = False, *,
+                    channels_first: bool = False) -> jax.Array:
+    """A chain of 1x1x1 ``Conv3d(bias=False) -> BatchNorm3d -> ReLU`` layers, ``channels[k]``
+    wide and named ``names[k]``: the embedding both PatchmatchNet's weight / similarity nets and
+    DS-PMNet's uncertainty branch start with.
+
+    ``[B, D, H, W, C] -> [B, D, H, W, channels[-1]]`` (:class:`Conv3dBnReLU`), or with
+    ``channels_first`` ``[B, C, D, H, W] -> [B, channels[-1], D, H, W]``
+    (:class:`PointwiseConv3dBnReLU`, the same variables). A function, not a module: called
+    inside a compact method, the layers belong to the caller, so the variable paths stay
+    ``<caller>/<names[k]>/conv/kernel`` and ``.../bn/*``.
+    """
+    if len(channels) != len(names):
+        raise ValueError(f"pointwise_chain needs one name per layer, got {channels} and {names}")
+    for features, name in zip(channels, names):
+        if channels_first:
+            x = PointwiseConv3dBnReLU(features, name=name)(x, train)
+        else:
+            x = Conv3dBnReLU(features, 1, 1, 0, name=name)(x, train)
+    return x
+
+
 class ConvTranspose2d(nn.Module):
     """``torch.nn.ConvTranspose2d`` with its exact output geometry, channels last.
 

@@ -134,6 +134,50 @@ def reliability(prob, hit, num_bins: int = 10) -> dict:
     return {"bins": bins, "ece": float(ece), "count": int(len(prob))}
 
 
+def fit_isotonic(prob, hit) -> tuple[np.ndarray, np.ndarray]:
+    """The monotone map from predicted probability to observed frequency (isotonic regression,
+    pool-adjacent-violators, the least-squares non-decreasing fit of ``hit`` on ``prob``).
+
+    Args:
+      prob: ``[N]`` predicted probabilities; hit: ``[N]`` bool outcomes.
+
+    Returns:
+      ``(knots, values)``, both ``[M]`` float64 and non-decreasing, for :func:`apply_isotonic`:
+      every pooled block's lowest and highest prediction (one knot when they are equal), each
+      with the block's frequency, so the map is the fit itself at the fitted predictions and
+      linear between blocks.
+    """
+    prob = np.asarray(prob, np.float64).ravel()
+    hit = np.asarray(hit, np.float64).ravel()
+    if prob.shape != hit.shape or prob.size == 0:
+        raise ValueError(f"fit_isotonic: prob {prob.shape} and hit {hit.shape} must be equal and non-empty")
+    order = np.argsort(prob, kind="stable")
+    # Ties share one block from the start, so equal predictions map to one value.
+    keys, start = np.unique(prob[order], return_index=True)
+    sums = np.add.reduceat(hit[order], start)
+    counts = np.diff(np.append(start, prob.size)).astype(np.float64)
+    lo, hi, total, n = [], [], [], []  # the blocks: lowest and highest key, sum of hits, count
+    for key, y, c in zip(keys, sums, counts):
+        lo.append(key)
+        hi.append(key)
+        total.append(y)
+        n.append(c)
+        while len(total) > 1 and total[-2] / n[-2] > total[-1] / n[-1]:  # a violator: pool with the block before
+            hi[-2], total[-2], n[-2] = hi[-1], total[-2] + total[-1], n[-2] + n[-1]
+            del lo[-1], hi[-1], total[-1], n[-1]
+    knots, values = [], []
+    for a, b, y, c in zip(lo, hi, total, n):
+        knots += [a] if a == b else [a, b]
+        values += [y / c] * (1 if a == b else 2)
+    return np.asarray(knots), np.asarray(values)
+
+
+def apply_isotonic(prob, knots: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Recalibrated probabilities: :func:`fit_isotonic`'s map, linear between its knots and
+    constant beyond them."""
+    return np.interp(np.asarray(prob, np.float64), knots, values)
+
+
 # ---------------------------------------------------------------------------------------------
 # DTU point clouds
 # ---------------------------------------------------------------------------------------------

@@ -1,4 +1,5 @@
-"""Depth-hypothesis samplers of DS-PMNet (pure JAX; no Flax). A public API.
+"""Depth-hypothesis samplers of DS-PMNet (pure JAX; no Flax). A public API; the PatchmatchNet
+port reads its neighbours and hypotheses with the same functions.
 
 Every function is pure and ``jit``-, ``vmap``- and ``grad``-able; randomness comes only from
 an explicit PRNG key argument.
@@ -104,6 +105,38 @@ def ring_offsets(dilations: tuple[int, ...] = (2, 4)) -> np.ndarray:
     return np.asarray(out, dtype=np.float32)
 
 
+def flow_to_channels(flow: jax.Array) -> jax.Array:
+    """``[B, M, H, W, 2] -> [B, H, W, 2M]``: a flow field as conv channels, neighbour-major
+    (channel ``2i`` the x and ``2i + 1`` the y offset of neighbour ``i``)."""
+    b, m, h, w, _ = flow.shape
+    return flow.transpose(0, 2, 3, 1, 4).reshape(b, h, w, 2 * m)
+
+
+def flow_from_channels(x: jax.Array) -> jax.Array:
+    """``[B, H, W, 2M] -> [B, M, H, W, 2]``: the inverse of :func:`flow_to_channels` (how both
+    models read the offsets a convolution predicts)."""
+    b, h, w, c = x.shape
+    if c % 2:
+        raise ValueError(f"a flow field needs an even channel count (2 per neighbour), got {c}")
+    return x.reshape(b, h, w, c // 2, 2).transpose(0, 3, 1, 2, 4)
+
+
+def neighbour_positions(offsets: jax.Array) -> jax.Array:
+    """Absolute pixel positions ``p + offsets[p]``: ``[B, M, H, W, 2]`` offsets ``(dx, dy)`` ->
+    ``[B, M, H, W, 2]`` coordinates ``(x, y)`` (pixel centres at integers)."""
+    _, _, height, width, _ = offsets.shape
+    grid = geometry.pixel_grid(height, width, dtype=offsets.dtype, xnp=jnp)
+    return grid[None, None] + offsets
+
+
+def read_at(maps: jax.Array, positions: jax.Array, *, padding: str = "border") -> jax.Array:
+    """Bilinear read of ``maps [B, H, W, C]`` at ``positions [B, M, h, w, 2]`` (pixel
+    coordinates ``(x, y)``) -> ``[B, M, h, w, C]``; ``padding`` is ``"border"`` (clamp) or
+    ``"zeros"``. The one gather behind both models' propagation and neighbour reads."""
+    values, _ = geometry.bilinear_sample_batch(maps, positions, padding=padding, xnp=jnp)
+    return values
+
+
 def flow_gather(field: jax.Array, offsets: jax.Array, *, padding: str = "border") -> jax.Array:
     """Propagation: sample a map at per-pixel offset positions (the plane-flow gather).
 
@@ -119,10 +152,7 @@ def flow_gather(field: jax.Array, offsets: jax.Array, *, padding: str = "border"
     """
     batch, height, width = field.shape
     offsets = jnp.broadcast_to(offsets, (batch, offsets.shape[1], height, width, 2))
-    grid = geometry.pixel_grid(height, width, dtype=offsets.dtype, xnp=jnp)
-    coords = grid[None, None] + offsets
-    values, _ = geometry.bilinear_sample_batch(field[..., None], coords, padding=padding, xnp=jnp)
-    return values[..., 0]
+    return read_at(field[..., None], neighbour_positions(offsets), padding=padding)[..., 0]
 
 
 def flow_gather_coarse(coarse: jax.Array, offsets: jax.Array, factor: int = 2, *,
@@ -147,12 +177,8 @@ def flow_gather_coarse(coarse: jax.Array, offsets: jax.Array, factor: int = 2, *
       ``[B, M, h * factor, w * factor]``.
     """
     batch, height, width = coarse.shape
-    fine_h, fine_w = height * factor, width * factor
-    offsets = jnp.broadcast_to(offsets, (batch, offsets.shape[1], fine_h, fine_w, 2))
-    grid = geometry.pixel_grid(fine_h, fine_w, dtype=offsets.dtype, xnp=jnp)
-    coords = (grid[None, None] + offsets) / factor
-    values, _ = geometry.bilinear_sample_batch(coarse[..., None], coords, padding=padding, xnp=jnp)
-    return values[..., 0]
+    offsets = jnp.broadcast_to(offsets, (batch, offsets.shape[1], height * factor, width * factor, 2))
+    return read_at(coarse[..., None], neighbour_positions(offsets) / factor, padding=padding)[..., 0]
 
 
 def decode_plane_flow(guide: jax.Array, residual: jax.Array) -> jax.Array:
@@ -168,10 +194,7 @@ def decode_plane_flow(guide: jax.Array, residual: jax.Array) -> jax.Array:
     Returns:
       ``[B, M, H, W, 2]``.
     """
-    _, _, height, width, _ = guide.shape
-    grid = geometry.pixel_grid(height, width, dtype=guide.dtype, xnp=jnp)
-    at, _ = geometry.bilinear_sample_batch(residual, grid[None, None] + guide, padding="border", xnp=jnp)
-    return guide + at
+    return guide + read_at(residual, neighbour_positions(guide))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -353,6 +376,19 @@ def sort_hypotheses(t: jax.Array) -> jax.Array:
 
 
 sort_hypotheses.defvjp(lambda t: jax.vjp(lambda x: jnp.sort(x, axis=1), t), lambda vjp_fn, g: vjp_fn(g))
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading a distribution over the hypotheses
+# ---------------------------------------------------------------------------------------------
+
+
+def expected_index(prob: jax.Array) -> jax.Array:
+    """``sum_k k p_k``: the expected hypothesis index of ``prob [B, D, H, W]`` (over D) ->
+    ``[B, H, W]``, a float in ``[0, D - 1]`` (both models' confidence windows are centred on it,
+    and PatchmatchNet's index regression interpolates at it)."""
+    num = prob.shape[1]
+    return jnp.sum(jnp.arange(num, dtype=prob.dtype)[None, :, None, None] * prob, axis=1)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -442,6 +442,68 @@ def _check_resumed_config(config: ExperimentConfig, workdir: pathlib.Path) -> No
                      f"train.init_from={workdir} to start from its weights), or pass train.allow_config_change=True")
 
 
+def _due(every: int, step: int, total: int) -> bool:
+    """Whether a job run every ``every`` steps (0: never) runs after ``step``: at its multiples,
+    and after the last step."""
+    return every > 0 and (step % every == 0 or step == total)
+
+
+@dataclasses.dataclass
+class _RunData:
+    """The datasets of one run and the step counts they give."""
+
+    train: Any
+    val: Any  # None without validation
+    steps_per_epoch: int
+    total_steps: int
+    shape_kw: dict  # num_views, height, width of a sample, for building the state
+
+
+def _run_data(config: ExperimentConfig, workdir: pathlib.Path) -> _RunData:
+    train_ds, val_ds = build_datasets(config, workdir)
+    if val_ds is not None and config.val.num_samples:
+        val_ds = _FirstSamples(val_ds, config.val.num_samples)
+    steps_per_epoch = len(train_ds) // config.optim.batch_size
+    if steps_per_epoch == 0:
+        raise ValueError(f"the training set has {len(train_ds)} samples, fewer than one batch of "
+                         f"{config.optim.batch_size}")
+    views, height, width = train_ds[0]["images"].shape[:3]
+    return _RunData(train_ds, val_ds, steps_per_epoch, config.train.num_steps or config.optim.epochs * steps_per_epoch,
+                    dict(num_views=views, height=height, width=width))
+
+
+def _restore_or_start(config: ExperimentConfig, model, tx, mesh, manager, log: run_log.MetricsLog, params_key,
+                      data: _RunData) -> tuple[training.TrainState, int, int | None]:
+    """The run's first state: the latest intact checkpoint's, or a new one (warm-started from
+    ``train.init_from``), with the event logged. Returns ``(state, data_step, resumed_from)``."""
+    is_main = jax.process_index() == 0
+    if manager.latest_step() is not None:
+        target = training.abstract_train_state(model, tx, mesh, **data.shape_kw)
+        state, data_step, resumed_from = training.restore_latest_intact(
+            manager, target, log=lambda m: print(m, file=sys.stderr) if is_main else None)
+        log.truncate_after(resumed_from)
+        log.write({"event": "resume", "step": resumed_from, "devices": jax.device_count(),
+                   "processes": jax.process_count()})
+        return state, data_step, resumed_from
+    state = training.create_train_state(model, tx, params_key, mesh, **data.shape_kw)
+    if config.train.init_from:
+        state = _init_from(state, config.train.init_from, mesh, config.model, config.train.init_modules)
+    log.write({"event": "start", "step": 0, "steps_per_epoch": data.steps_per_epoch, "total_steps": data.total_steps,
+               "devices": jax.device_count(), "processes": jax.process_count()})
+    return state, 0, None
+
+
+def _train_record(pending: list[dict], meter: _StepMeter, step: int, steps_per_epoch: int, batch_size: int) -> dict:
+    """The log record of the steps in ``pending``: their mean metrics and the interval's rate."""
+    record = _mean_records(pending)
+    rate = meter.lap()
+    if rate is not None:
+        record["steps_per_s"] = rate
+        record["samples_per_s"] = rate * batch_size
+    record.update(step=step, epoch=step / steps_per_epoch, time=time.time())
+    return record
+
+
 def train_and_evaluate(config: ExperimentConfig, workdir) -> dict:
     """Train (or resume) ``config`` in ``workdir``; see the module docstring for what it writes.
 
@@ -459,76 +521,40 @@ def train_and_evaluate(config: ExperimentConfig, workdir) -> dict:
     runtime.enable_compilation_cache(None if cache == "default" else cache)
     is_main = jax.process_index() == 0
     _check_resumed_config(config, workdir)
-    train_ds, val_ds = build_datasets(config, workdir)
-    if val_ds is not None and config.val.num_samples:
-        val_ds = _FirstSamples(val_ds, config.val.num_samples)
-
+    data = _run_data(config, workdir)
     mesh = training.make_mesh()
-    batch_size = config.optim.batch_size
+    batch_size, total = config.optim.batch_size, data.total_steps
     training.check_batch_size(batch_size, mesh)
-    steps_per_epoch = len(train_ds) // batch_size
-    if steps_per_epoch == 0:
-        raise ValueError(f"the training set has {len(train_ds)} samples, fewer than one batch of {batch_size}")
-    total = config.train.num_steps or config.optim.epochs * steps_per_epoch
-    views, height, width = train_ds[0]["images"].shape[:3]
 
     model = build_model(config.model)
-    tx = training.make_optimizer(config.optim, steps_per_epoch)
-    schedule = training.piecewise_schedule(config.optim.learning_rate, steps_per_epoch, config.optim.decay_epochs,
-                                           config.optim.decay_factor)
-    base = jax.random.key(config.seed)
-    params_key, step_key, eval_key = (jax.random.fold_in(base, i) for i in range(3))
-    shape_kw = dict(num_views=views, height=height, width=width)
-
+    tx = training.make_optimizer(config.optim, data.steps_per_epoch)
+    schedule = training.piecewise_schedule(config.optim.learning_rate, data.steps_per_epoch,
+                                           config.optim.decay_epochs, config.optim.decay_factor)
+    params_key, step_key, eval_key = (jax.random.fold_in(jax.random.key(config.seed), i) for i in range(3))
     manager = training.make_checkpoint_manager(workdir / "checkpoints", config.checkpoint)
     log = run_log.MetricsLog(workdir, enabled=is_main)
-    resumed_from = None
-    if manager.latest_step() is not None:
-        target = training.abstract_train_state(model, tx, mesh, **shape_kw)
-        state, data_step, resumed_from = training.restore_latest_intact(
-            manager, target, log=lambda m: print(m, file=sys.stderr) if is_main else None)
-        log.truncate_after(resumed_from)
-        log.write({"event": "resume", "step": resumed_from, "devices": jax.device_count(),
-                   "processes": jax.process_count()})
-    else:
-        state = training.create_train_state(model, tx, params_key, mesh, **shape_kw)
-        data_step = 0
-        if config.train.init_from:
-            state = _init_from(state, config.train.init_from, mesh, config.model, config.train.init_modules)
-        log.write({"event": "start", "step": 0, "steps_per_epoch": steps_per_epoch, "total_steps": total,
-                   "devices": jax.device_count(), "processes": jax.process_count()})
-
+    state, data_step, resumed_from = _restore_or_start(config, model, tx, mesh, manager, log, params_key, data)
     if is_main:  # only now: the run goes on with this config (checked, restored or initialised)
         config_lib.save_json(config, workdir / "config.json")
+
     train_step = training.make_train_step(model, tx, config.loss, step_key, mesh, schedule=schedule, donate=False)
-    eval_step = None
-    val_bs = config.val.batch_size or batch_size
-    if val_ds is not None and (config.val.every_steps or config.val.picture_every_steps):
+    eval_step, val_bs = None, config.val.batch_size or batch_size
+    if data.val is not None and (config.val.every_steps or config.val.picture_every_steps):
         training.check_batch_size(val_bs, mesh)
         eval_step = training.make_eval_step(model, config.loss, eval_key, mesh)
-
     first_val = None
     if eval_step is not None and config.val.every_steps and config.val.at_start and resumed_from is None:
-        first_val = _validate(state, eval_step, val_ds, val_bs, mesh, config)
+        first_val = _validate(state, eval_step, data.val, val_bs, mesh, config)
         log.write(dict(first_val, step=0, time=time.time()))
 
     step = int(jax.device_get(state.step))
     bar = tqdm(total=total, initial=step, desc="train", unit="step", dynamic_ncols=True,
                disable=not (is_main and config.train.progress))
-    stop = _StopRequest()
+    stop, meter = _StopRequest(), _StepMeter()
     pending: list[dict] = []
     last_train, last_val = None, None
-    meter = _StepMeter()
     interrupted = failed = False
-    log_every = max(config.train.log_every_steps, 1)
-
-    def at_multiple_of(every: int) -> bool:  # the step is a multiple of ``every`` (0: never)
-        return every > 0 and step % every == 0
-
-    def checkpoint(metrics=None):
-        return training.save_checkpoint(manager, state, data_step, metrics=metrics)
-
-    iterator = _batches(train_ds, batch_size, config, shuffle=True, seed=config.seed,
+    iterator = _batches(data.train, batch_size, config, shuffle=True, seed=config.seed,
                         start_step=data_step) if step < total else None
     if is_main and step < total:
         tqdm.write("train: compiling the training step (the first step includes it)...", file=sys.stderr)
@@ -537,8 +563,7 @@ def train_and_evaluate(config: ExperimentConfig, workdir) -> dict:
             batch = training.global_batch(next(iterator), mesh)
             t0 = time.perf_counter()  # after the data: first_step_s is compile + one step
             state, m = train_step(state, batch)
-            step += 1
-            data_step += 1
+            step, data_step = step + 1, data_step + 1
             meter.count()
             pending.append(m)
             if meter.first_step_s is None:
@@ -548,32 +573,24 @@ def train_and_evaluate(config: ExperimentConfig, workdir) -> dict:
                     tqdm.write(f"train: compiled, and ran the first step, in {meter.first_step_s:.1f} s",
                                file=sys.stderr)
             bar.update(1)
-            if at_multiple_of(log_every) or step == total:
-                record = _mean_records(pending)
+            if _due(max(config.train.log_every_steps, 1), step, total):
+                last_train = _train_record(pending, meter, step, data.steps_per_epoch, batch_size)
                 pending = []
-                rate = meter.lap()
-                if rate is not None:
-                    record["steps_per_s"] = rate
-                    record["samples_per_s"] = rate * batch_size
-                record.update(step=step, epoch=step / steps_per_epoch, time=time.time())
-                log.write(record)
-                last_train = record
-                bar.set_postfix(loss=f"{record['train/loss']:.4g}",
-                                samples_s=f"{record.get('samples_per_s', float('nan')):.3g}")
-            validated = False
-            if eval_step is not None and (at_multiple_of(config.val.every_steps)
-                                          or (step == total and config.val.every_steps)):
-                last_val = _validate(state, eval_step, val_ds, val_bs, mesh, config)
+                log.write(last_train)
+                bar.set_postfix(loss=f"{last_train['train/loss']:.4g}",
+                                samples_s=f"{last_train.get('samples_per_s', float('nan')):.3g}")
+            validated = eval_step is not None and _due(config.val.every_steps, step, total)
+            if validated:
+                last_val = _validate(state, eval_step, data.val, val_bs, mesh, config)
                 log.write(dict(last_val, step=step, time=time.time()))
-                checkpoint({k: v for k, v in last_val.items() if math.isfinite(v)})
-                validated = True
+                training.save_checkpoint(manager, state, data_step,
+                                         metrics={k: v for k, v in last_val.items() if math.isfinite(v)})
                 meter.restart()  # keep validation out of the throughput
-            if eval_step is not None and (at_multiple_of(config.val.picture_every_steps)
-                                          or (step == total and config.val.picture_every_steps)):
-                _pictures(state, eval_step, val_ds, val_bs, mesh, config, workdir / "pictures", step)
+            if eval_step is not None and _due(config.val.picture_every_steps, step, total):
+                _pictures(state, eval_step, data.val, val_bs, mesh, config, workdir / "pictures", step)
                 meter.restart()
-            if not validated and (at_multiple_of(config.checkpoint.every_steps) or step == total):
-                checkpoint()
+            if not validated and (_due(config.checkpoint.every_steps, step, total) or step == total):
+                training.save_checkpoint(manager, state, data_step)
             if stop.requested():
                 interrupted = True
                 break
@@ -591,9 +608,8 @@ def train_and_evaluate(config: ExperimentConfig, workdir) -> dict:
         if interrupted or failed:
             # Checkpoint first: writing to a broken terminal (the bar) must not cost the state.
             step = int(jax.device_get(state.step))
-            data_step = step
             try:
-                checkpoint()
+                training.save_checkpoint(manager, state, step)
             except Exception as e:  # noqa: BLE001 - report, and let the original error surface
                 print(f"could not save a checkpoint at step {step}: {e}", file=sys.stderr)
             log.write({"event": "interrupted" if interrupted else "failed", "step": step, "signal": stop.signum})
@@ -608,19 +624,9 @@ def train_and_evaluate(config: ExperimentConfig, workdir) -> dict:
     if not interrupted:
         log.write({"event": "end", "step": step})
     log.close()
-    return {
-        "step": step,
-        "skipped": int(jax.device_get(state.skipped)),
-        "interrupted": interrupted,
-        "signal": stop.signum,
-        "resumed_from": resumed_from,
-        "train": last_train,
-        "val": last_val,
-        "first_val": first_val,
-        "best_step": best,
-        "first_step_s": meter.first_step_s,
-        "step_s": meter.step_s,
-    }
+    return {"step": step, "skipped": int(jax.device_get(state.skipped)), "interrupted": interrupted,
+            "signal": stop.signum, "resumed_from": resumed_from, "train": last_train, "val": last_val,
+            "first_val": first_val, "best_step": best, "first_step_s": meter.first_step_s, "step_s": meter.step_s}
 
 
 # ---------------------------------------------------------------------------------------------

@@ -13,6 +13,13 @@ the constant is their median valid depth, the per-pixel mean their mean valid de
 Printed: one Markdown row per model and prior, the means over the reference views of AbsRel,
 delta < 1.25 and the % of pixels within 5 % (and 1 %) of the GT, with the CPU in the header.
 ``--json FILE`` also writes the per-view figures.
+
+Calibration: for each DS-PMNet model, the reliability table of the mixture's predicted
+``P(|z - mu| < R2)`` at the finest level against how often the GT fell there (10 bins, ECE).
+``--calibrate-on 0-59`` also fits a monotone map from predicted to observed
+(``metrics.fit_isotonic``) on those frames' pixels and scores the mapped probabilities on
+``--ids``: held-out frames, so the second table says what a recalibration fitted on training
+frames is worth.
 """
 
 from __future__ import annotations
@@ -139,6 +146,9 @@ def main(argv=None) -> int:
     parser.add_argument("--json", default="")
     parser.add_argument("--calibration-png", default="",
                         help="reliability diagram of the first DS-PMNet model's P(|z - mu| < R2) (PNG)")
+    parser.add_argument("--calibrate-on", default="",
+                        help="frames (e.g. 0-59, sources from the same ids) to fit a monotone recalibration of "
+                             "each DS-PMNet model's P(|z - mu| < R2) on; it is then scored on --ids")
     args = parser.parse_args(argv)
     quiet.silence_unactionable_warnings()
     results: dict[str, list[dict]] = {}
@@ -158,6 +168,12 @@ def main(argv=None) -> int:
                                             args.width, args.seed)
         if cal is not None and name not in calibration:
             calibration[name] = metrics.reliability(*cal)
+            if args.calibrate_on:
+                _, fit = evaluate_model(checkpoint, args.scene, args.calibrate_on, args.num_views, args.height,
+                                        args.width, args.seed)
+                knots, values = metrics.fit_isotonic(*fit)
+                calibration[f"{name}, recalibrated on {args.calibrate_on}"] = metrics.reliability(
+                    metrics.apply_isotonic(cal[0], knots, values), cal[1])
         print(f"{name}: {len(results[name])} views in {time.time() - t0:.0f} s", file=sys.stderr, flush=True)
     size = f"{args.height}x{args.width}" if args.height else "native size"
     print(f"{pathlib.Path(args.scene).name}, references {args.ids} (sources from the same ids), {args.num_views} "

@@ -2,9 +2,10 @@
 
     python scripts/testbed_report.py runs/testbed_full runs/testbed_baseline ...
 
-Every workdir must have been trained on the same generated data (``WORKDIR/data``, from
-``configs/synthetic_testbed.py``); the priors are fitted on the first workdir's training scenes
-and scored on its validation scenes, the samples the runs validate on:
+Every workdir must have been trained on the same generated data (``data.root`` of its
+``config.json``, or ``WORKDIR/data``; from ``configs/synthetic_testbed.py``): a run on other
+data is an error. The priors are fitted on the training scenes and scored on the validation
+scenes, the samples the runs validate on:
 
 * constant t: the median over the training references' valid pixels of the normalised inverse
   depth ``t = (1/d - 1/d_max) / (1/d_min - 1/d_max)`` (each sample's own range), turned back
@@ -12,8 +13,12 @@ and scored on its validation scenes, the samples the runs validate on:
 * per-pixel mean: the mean t of each pixel over the training references, likewise.
 
 Runs: the validation of the initial parameters (step 0), the last validation, and the best
-(lowest MAE) one, from ``metrics.jsonl``. ``--seeds`` groups runs whose names differ only in a
-``_seed<N>`` suffix into mean +- std rows.
+(lowest MAE) one, from ``metrics.jsonl``; with ``--at-step N``, the validation at step N
+stands for the last (and the best is the best up to N), so runs of several lengths are scored
+at one budget. ``--seeds`` groups runs whose names differ only in a
+``_seed<N>`` suffix into mean +- sd rows (sample sd, ``ddof=1``), with each row's share of
+pixels within 1 % as a multiple of the per-pixel prior's, and the difference of every row from
+the first group against the larger of the two rows' seed sd.
 """
 
 from __future__ import annotations
@@ -69,12 +74,46 @@ def prior_metrics(data_root) -> dict[str, dict]:
     return out
 
 
-def run_records(workdir) -> dict:
+def data_root(workdir) -> pathlib.Path:
+    """The generated data a workdir trained on: its config's ``data.root``, else ``WORKDIR/data``."""
+    workdir = pathlib.Path(workdir)
+    root = json.loads((workdir / "config.json").read_text()).get("data", {}).get("root") or ""
+    return pathlib.Path(root) if root else workdir / "data"
+
+
+def common_data_root(workdirs) -> pathlib.Path:
+    """The one data root of ``workdirs``; ``ValueError`` naming the runs when they differ, or when
+    one run's data was generated with other settings (its ``data.synthetic``)."""
+    roots, settings = {}, {}
+    for w in workdirs:
+        cfg = json.loads((pathlib.Path(w) / "config.json").read_text())
+        roots.setdefault(str(data_root(w).resolve()), []).append(pathlib.Path(w).name)
+        settings.setdefault(json.dumps(cfg.get("data", {}).get("synthetic"), sort_keys=True), []).append(
+            pathlib.Path(w).name)
+    if len(roots) > 1 or len(settings) > 1:
+        groups = roots if len(roots) > 1 else settings
+        raise ValueError("the runs did not train on the same data: " + "; ".join(
+            f"{', '.join(names)} on {key if groups is roots else 'data.synthetic ' + key}"
+            for key, names in groups.items()))
+    return pathlib.Path(next(iter(roots)))
+
+
+def run_records(workdir, at_step: int | None = None) -> dict:
+    """A run's table row: its settings, steps, minutes, and the validations at step 0, last (the
+    one at ``at_step`` when given: a budget shared by runs that trained for longer) and best
+    (lowest MAE up to that step). ``ValueError`` when the run has no validation at ``at_step``."""
     workdir = pathlib.Path(workdir)
     records = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines() if line.strip()]
     vals = [r for r in records if "val/mae" in r]
     steps = max((r["step"] for r in records if "train/loss" in r), default=0)
     times = [r["time"] for r in records if "time" in r]
+    if at_step is not None:
+        if not any(r["step"] == at_step for r in vals):
+            raise ValueError(f"{workdir}: no validation at step {at_step} (validated at "
+                             f"{sorted({r['step'] for r in vals})})")
+        vals = [r for r in vals if r["step"] <= at_step]
+        steps = at_step
+        times = [r["time"] for r in records if "time" in r and r["step"] <= at_step]
     cfg = json.loads((workdir / "config.json").read_text())
     model = cfg.get("model", {})
     return {"run": workdir.name, "propagation": model.get("propagation"), "perturbation": model.get("perturbation"),
@@ -107,31 +146,68 @@ def table(priors: dict, runs: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def seed_table(runs: list[dict]) -> str:
+SEED_KEYS = (("val/mae", "MAE", ".4f"), ("val/absrel", "AbsRel", ".4f"), ("val/rel<0.01", "% within 1 %", ".2f"),
+             ("val/rel<0.05", "% within 5 %", ".2f"))
+
+
+def seed_groups(runs: list[dict]) -> dict[str, dict]:
+    """``{row: {"seeds": n, key: (mean, sd)}}`` of the last validations, runs grouped by name
+    without their ``_seed<N>`` suffix (sd with ``ddof=1``; 0 for one seed)."""
     groups: dict[str, list[dict]] = {}
     for r in runs:
         if r["last"] is not None:
             groups.setdefault(re.sub(r"_seed\d+$", "", r["run"]), []).append(r["last"])
-    lines = ["| row | seeds | MAE | % within 1 % |", "|---|---|---|---|"]
+    out = {}
     for name, recs in groups.items():
-        mae = np.array([x["val/mae"] for x in recs])
-        within = np.array([x["val/rel<0.01"] for x in recs])
-        lines.append(f"| {name} | {len(recs)} | {mae.mean():.4f} ± {mae.std():.4f} | "
-                     f"{within.mean():.2f} ± {within.std():.2f} |")
+        out[name] = {"seeds": len(recs)}
+        for key, _, _ in SEED_KEYS:
+            v = np.array([x[key] for x in recs], np.float64)
+            out[name][key] = (float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else 0.0)
+    return out
+
+
+def seed_table(runs: list[dict], prior_within: float) -> str:
+    """Mean +- sd per row, the within-1 % share over the per-pixel prior's (``prior_within``),
+    and each row's MAE and within-1 % differences from the first row, beside the larger sd."""
+    groups = seed_groups(runs)
+    head = "| row | seeds | " + " | ".join(label for _, label, _ in SEED_KEYS) + " | within 1 % / prior |"
+    lines = [head, "|" + "---|" * (len(SEED_KEYS) + 3)]
+    for name, g in groups.items():
+        cells = [f"{g[k][0]:{spec}} ± {g[k][1]:{spec}}" for k, _, spec in SEED_KEYS]
+        ratio = g["val/rel<0.01"][0] / prior_within
+        lines.append(f"| {name} | {g['seeds']} | " + " | ".join(cells) + f" | {ratio:.1f}x |")
+    if len(groups) > 1:
+        (first, ref), *others = groups.items()
+        lines += ["", f"| row minus {first} | MAE (larger sd) | % within 1 % (larger sd) |", "|---|---|---|"]
+        for name, g in others:
+            cells = [f"{g[k][0] - ref[k][0]:+{spec}} ({max(g[k][1], ref[k][1]):{spec}})"
+                     for k, spec in (("val/mae", ".4f"), ("val/rel<0.01", ".2f"))]
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("workdirs", nargs="+")
-    parser.add_argument("--seeds", action="store_true", help="also a mean +- std table over _seed<N> runs")
+    parser.add_argument("--seeds", action="store_true", help="also a mean +- sd table over _seed<N> runs")
+    parser.add_argument("--at-step", type=int, default=None,
+                        help="score every run at its validation of this step (one budget for runs of several lengths)")
     args = parser.parse_args(argv)
-    priors = prior_metrics(pathlib.Path(args.workdirs[0]) / "data")
-    runs = [run_records(w) for w in args.workdirs]
+    try:
+        root = common_data_root(args.workdirs)
+    except (OSError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    priors = prior_metrics(root)
+    try:
+        runs = [run_records(w, args.at_step) for w in args.workdirs]
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     print(table(priors, runs))
     if args.seeds:
         print()
-        print(seed_table(runs))
+        print(seed_table(runs, priors["per-pixel-mean prior"]["rel<0.01"]))
     return 0
 
 

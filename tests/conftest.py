@@ -12,7 +12,20 @@ import pathlib
 # Fake CPU devices for the sharding tests; set before JAX initialises its backends.
 os.environ.setdefault("JAX_NUM_CPU_DEVICES", "2")
 
+import atexit  # noqa: E402
+import shutil  # noqa: E402
+import tempfile  # noqa: E402
+
 import pytest  # noqa: E402
+
+# The persistent compilation cache, which `evaluate.main` and the training subprocesses turn on,
+# points at a folder of this session's own: the suite starts as cold as on a clean CI machine
+# (a warm ~/.cache would hide compile time), and later tests still reuse what earlier ones
+# compiled. A DS_PMNET_CACHE_DIR set by the caller is kept.
+if "DS_PMNET_CACHE_DIR" not in os.environ:
+    _SESSION_CACHE = tempfile.mkdtemp(prefix="ds_pmnet_test_jax_cache_")
+    os.environ["DS_PMNET_CACHE_DIR"] = _SESSION_CACHE
+    atexit.register(shutil.rmtree, _SESSION_CACHE, ignore_errors=True)
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 SHARED = REPO_ROOT.parent / "shared"

@@ -1,4 +1,4 @@
-"""COLMAP sparse-model import (ds_pmnet_jax.data.colmap).
+"""COLMAP sparse models (ds_pmnet_jax.data.colmap_model) and their import (ds_pmnet_jax.data.colmap).
 
 The scenes are synthetic with known cameras: points are projected with COLMAP's own convention
 (pixel corner at the origin, so the upper-left pixel centre is (0.5, 0.5)) and kept where they
@@ -23,12 +23,12 @@ import pytest
 from scipy.ndimage import map_coordinates
 from scipy.spatial.transform import Rotation
 
-from ds_pmnet_jax.data import colmap, io
+from ds_pmnet_jax.data import colmap, colmap_model, io
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 
-CAM_PINHOLE = colmap.ColmapCamera(1, "PINHOLE", 64, 48, np.array([60.5, 58.25, 31.7, 24.3]))
-CAM_SIMPLE = colmap.ColmapCamera(2, "SIMPLE_PINHOLE", 80, 60, np.array([70.0, 40.2, 29.9]))
+CAM_PINHOLE = colmap_model.ColmapCamera(1, "PINHOLE", 64, 48, np.array([60.5, 58.25, 31.7, 24.3]))
+CAM_SIMPLE = colmap_model.ColmapCamera(2, "SIMPLE_PINHOLE", 80, 60, np.array([70.0, 40.2, 29.9]))
 # COLMAP ids deliberately out of name order; one name in a sub-folder.
 IMAGE_IDS = [17, 4, 9, 30, 2, 11, 25, 8]
 NAMES = ["sub/m.png", "b.png", "k.png", "a.png", "z.png", "c.png", "q.png", "f.png"]
@@ -37,7 +37,7 @@ CLOUD_B = np.array([0.0, 0.0, 100.0])
 
 @dataclasses.dataclass
 class Scene:
-    model: colmap.ColmapModel
+    model: colmap_model.ColmapModel
     rot: dict  # image id -> R [3, 3] (world->camera)
     trans: dict  # image id -> t [3]
     xyz: np.ndarray  # [P, 3]
@@ -110,13 +110,13 @@ def make_scene(seed=0, image_ids=IMAGE_IDS, names=NAMES, cams=(CAM_PINHOLE, CAM_
             tracks[p].append((iid, idx))
         q_xyzw = Rotation.from_matrix(rot[iid]).as_quat()  # scipy: scalar last, Hamilton
         qvec = np.array([q_xyzw[3], *q_xyzw[:3]])
-        images[iid] = colmap.ColmapImage(
+        images[iid] = colmap_model.ColmapImage(
             iid, qvec, trans[iid], cam_of[iid], name, np.array(kp_xy).reshape(-1, 2), np.array(kp_id, np.int64)
         )
-    points = colmap.Points3D.from_tracks(
+    points = colmap_model.Points3D.from_tracks(
         point_ids, xyz, rng.integers(0, 256, size=(len(xyz), 3)), rng.uniform(0, 2, size=len(xyz)), tracks
     )
-    model = colmap.ColmapModel(cameras=cameras, images=images, points=points)
+    model = colmap_model.ColmapModel(cameras=cameras, images=images, points=points)
     return Scene(model, rot, trans, xyz, visible, cxy)
 
 
@@ -175,7 +175,7 @@ def converted(scene, tmp_path_factory):
     write_images(scene, root / "images")
     out = {}
     for fmt in ("txt", "bin"):
-        colmap.write_model(scene.model, root / f"sparse_{fmt}", fmt=fmt)
+        colmap_model.write_model(scene.model, root / f"sparse_{fmt}", fmt=fmt)
         views = colmap.import_colmap(
             root / f"sparse_{fmt}", root / "images", root / f"out_{fmt}", max_sources=3, image_ext="png", progress=False
         )
@@ -214,16 +214,16 @@ def test_cameras_round_trip_with_half_pixel_shift(scene, converted, fmt):
 def test_quaternions_match_scipy():
     rng = np.random.default_rng(3)
     for R in Rotation.random(50, random_state=4).as_matrix():
-        q = colmap.rotmat_to_qvec(R)
+        q = colmap_model.rotmat_to_qvec(R)
         ref = Rotation.from_matrix(R).as_quat()
         ref = np.array([ref[3], *ref[:3]])
         ref = -ref if ref[0] < 0 else ref
         np.testing.assert_allclose(q, ref, atol=1e-12)
-        np.testing.assert_allclose(colmap.qvec_to_rotmat(q * rng.uniform(0.5, 2)), R, atol=1e-12)
+        np.testing.assert_allclose(colmap_model.qvec_to_rotmat(q * rng.uniform(0.5, 2)), R, atol=1e-12)
     # 180-degree turns (w = 0) take the non-trace branches.
     for axis in np.eye(3):
         R = Rotation.from_rotvec(np.pi * axis).as_matrix()
-        np.testing.assert_allclose(colmap.qvec_to_rotmat(colmap.rotmat_to_qvec(R)), R, atol=1e-12)
+        np.testing.assert_allclose(colmap_model.qvec_to_rotmat(colmap_model.rotmat_to_qvec(R)), R, atol=1e-12)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -263,7 +263,7 @@ def test_depth_fallback_to_frustum_and_error_without_points(scene):
     for p in range(len(pts)):
         ids, idx = pts.track(p)
         tracks.append([(int(a), int(b)) for a, b in zip(ids, idx) if a != dropped])
-    points = colmap.Points3D.from_tracks(pts.ids, pts.xyz, pts.rgb, pts.error, tracks)
+    points = colmap_model.Points3D.from_tracks(pts.ids, pts.xyz, pts.rgb, pts.error, tracks)
     model = dataclasses.replace(scene.model, points=points)
     views = colmap.build_views(model, percentiles=(5.0, 95.0), margin=0.1)
     v = sorted_ids(scene).index(dropped)
@@ -276,7 +276,9 @@ def test_depth_fallback_to_frustum_and_error_without_points(scene):
     # No track and nothing in front: a camera at z = -50 looking down -z.
     R = np.diag([1.0, -1.0, -1.0])
     t = -R @ np.array([0.0, 0.0, -50.0])
-    away = colmap.ColmapImage(77, colmap.rotmat_to_qvec(R), t, 1, "away.png", np.zeros((0, 2)), np.zeros(0, np.int64))
+    away = colmap_model.ColmapImage(
+        77, colmap_model.rotmat_to_qvec(R), t, 1, "away.png", np.zeros((0, 2)), np.zeros(0, np.int64)
+    )
     model = dataclasses.replace(scene.model, images={**scene.model.images, 77: away})
     with pytest.raises(ValueError, match=r"away\.png.*no sparse point in front"):
         colmap.build_views(model)
@@ -346,8 +348,8 @@ def test_text_and_binary_imports_are_identical(scene, converted):
 
 def test_model_writers_round_trip(scene, tmp_path):
     for fmt in ("txt", "bin"):
-        colmap.write_model(scene.model, tmp_path / fmt, fmt=fmt)
-        back = colmap.read_model(tmp_path / fmt)
+        colmap_model.write_model(scene.model, tmp_path / fmt, fmt=fmt)
+        back = colmap_model.read_model(tmp_path / fmt)
         assert back.cameras.keys() == scene.model.cameras.keys() and back.images.keys() == scene.model.images.keys()
         for cid, cam in scene.model.cameras.items():
             b = back.cameras[cid]
@@ -358,8 +360,15 @@ def test_model_writers_round_trip(scene, tmp_path):
             assert (b.name, b.camera_id) == (im.name, im.camera_id)
             for field in ("qvec", "tvec", "xys", "point3d_ids"):
                 np.testing.assert_array_equal(getattr(b, field), getattr(im, field))
-        for field in dataclasses.fields(colmap.Points3D):
+        for field in dataclasses.fields(colmap_model.Points3D):
             np.testing.assert_array_equal(getattr(back.points, field.name), getattr(scene.model.points, field.name))
+
+
+def test_format_module_imports_no_jax():
+    """colmap_model (the format) imports no JAX, in a fresh interpreter: reading a model needs numpy only."""
+    code = "import sys, ds_pmnet_jax.data.colmap_model; print('jax' in sys.modules)"
+    run = subprocess.run([sys.executable, "-c", code], cwd=REPO_ROOT, capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0 and run.stdout.strip() == "False", run.stderr
 
 
 def test_binary_layout_matches_hand_packed_files(tmp_path):
@@ -385,7 +394,7 @@ def test_binary_layout_matches_hand_packed_files(tmp_path):
         + struct.pack("<Q3d3BdQ", 99, 0.1, 0.2, 5.0, 10, 20, 30, 0.75, 1)
         + struct.pack("<ii", 12, 0)
     )
-    m = colmap.read_model(tmp_path)
+    m = colmap_model.read_model(tmp_path)
     assert m.cameras[7].model == "PINHOLE" and (m.cameras[7].width, m.cameras[7].height) == (640, 480)
     np.testing.assert_array_equal(m.cameras[7].params, [500.0, 510.0, 320.5, 240.25])
     assert m.cameras[3].model == "SIMPLE_PINHOLE"
@@ -406,7 +415,7 @@ def test_binary_layout_matches_hand_packed_files(tmp_path):
     np.testing.assert_array_equal(m.points.track_image_ids, [12])
     np.testing.assert_array_equal(m.points.track_point2d_idx, [0])
     # Our writer reproduces the hand-packed bytes (ids sorted, as COLMAP writes them).
-    colmap.write_model(m, tmp_path / "again", fmt="bin")
+    colmap_model.write_model(m, tmp_path / "again", fmt="bin")
     for name in ("images.bin", "points3D.bin"):
         assert (tmp_path / "again" / name).read_bytes() == (tmp_path / name).read_bytes()
     cams = (tmp_path / "cameras.bin").read_bytes()
@@ -420,7 +429,7 @@ def test_resize_intrinsics_follow_the_pixels(tmp_path):
     scene = make_scene(
         seed=5, image_ids=[3, 1, 2], names=["v1.png", "v0.png", "v2.png"], cams=(CAM_PINHOLE,), n_b_views=0
     )
-    colmap.write_model(scene.model, tmp_path / "sparse", fmt="bin")
+    colmap_model.write_model(scene.model, tmp_path / "sparse", fmt="bin")
     write_images(scene, tmp_path / "images")
     for label, kwargs, size in [("down", {"max_size": 32}, (32, 24)), ("up", {"scale": (128, 96)}, (128, 96))]:
         out = tmp_path / label
@@ -452,7 +461,7 @@ def test_resize_intrinsics_follow_the_pixels(tmp_path):
 
 def distorted_model(scene):
     cams = dict(scene.model.cameras)
-    cams[3] = colmap.ColmapCamera(3, "OPENCV", 64, 48, np.array([60.0, 60.0, 32.0, 24.0, 0.01, -0.002, 0.0, 0.0]))
+    cams[3] = colmap_model.ColmapCamera(3, "OPENCV", 64, 48, np.array([60.0, 60.0, 32.0, 24.0, 0.01, -0.002, 0.0, 0.0]))
     iid = IMAGE_IDS[1]
     images = dict(scene.model.images)
     images[iid] = dataclasses.replace(images[iid], camera_id=3)
@@ -461,10 +470,10 @@ def distorted_model(scene):
 
 @pytest.mark.parametrize("fmt", ["txt", "bin"])
 def test_distorted_camera_model_is_refused(scene, tmp_path, fmt):
-    colmap.write_model(distorted_model(scene), tmp_path, fmt=fmt)
+    colmap_model.write_model(distorted_model(scene), tmp_path, fmt=fmt)
     path = tmp_path / f"cameras.{fmt}"
     with pytest.raises(ValueError) as info:
-        colmap.read_model(tmp_path)
+        colmap_model.read_model(tmp_path)
     msg = str(info.value)
     assert str(path) in msg and "camera 3" in msg and "OPENCV" in msg
     assert "colmap image_undistorter --image_path" in msg and f"--input_path {tmp_path}" in msg
@@ -508,42 +517,42 @@ MALFORMED = [
 
 @pytest.mark.parametrize("fname,predicate,edit,expect", MALFORMED)
 def test_malformed_text_names_file_and_line(scene, tmp_path, fname, predicate, edit, expect):
-    colmap.write_model(scene.model, tmp_path, fmt="txt")
+    colmap_model.write_model(scene.model, tmp_path, fmt="txt")
     line = _corrupt(tmp_path / fname, predicate, edit)
     with pytest.raises(ValueError, match=expect) as info:
-        colmap.read_model(tmp_path)
+        colmap_model.read_model(tmp_path)
     assert f"{tmp_path / fname}, line {line}:" in str(info.value)
 
 
 def test_malformed_keypoint_line_names_its_line(scene, tmp_path):
-    colmap.write_model(scene.model, tmp_path, fmt="txt")
+    colmap_model.write_model(scene.model, tmp_path, fmt="txt")
     # The line after the first image header holds its keypoints.
     path = tmp_path / "images.txt"
     header = next(k for k, ln in enumerate(path.read_text().splitlines()) if _first_data(k, ln))
     line = _corrupt(path, lambda k, ln: k == header + 1, lambda ln: ln + " 1.5")
     with pytest.raises(ValueError, match="triples") as info:
-        colmap.read_model(tmp_path)
+        colmap_model.read_model(tmp_path)
     assert f"images.txt, line {line}:" in str(info.value)
 
 
 @pytest.mark.parametrize("fname", ["cameras.bin", "images.bin", "points3D.bin"])
 def test_truncated_or_padded_binary_names_file(scene, tmp_path, fname):
-    colmap.write_model(scene.model, tmp_path, fmt="bin")
+    colmap_model.write_model(scene.model, tmp_path, fmt="bin")
     path = tmp_path / fname
     data = path.read_bytes()
     for cut in (len(data) - 5, len(data) // 2, 4):
         path.write_bytes(data[:cut])
         with pytest.raises(ValueError, match="truncated") as info:
-            colmap.read_model(tmp_path)
+            colmap_model.read_model(tmp_path)
         assert str(path) in str(info.value)
     path.write_bytes(data + b"\x00\x01")
     with pytest.raises(ValueError, match="unexpected bytes") as info:
-        colmap.read_model(tmp_path)
+        colmap_model.read_model(tmp_path)
     assert str(path) in str(info.value)
 
 
 def test_image_size_mismatch_and_missing_image(scene, tmp_path):
-    colmap.write_model(scene.model, tmp_path / "sparse", fmt="bin")
+    colmap_model.write_model(scene.model, tmp_path / "sparse", fmt="bin")
     write_images(scene, tmp_path / "images")
     name = scene.model.images[IMAGE_IDS[0]].name
     io.write_image(tmp_path / "images" / name, np.zeros((10, 12, 3), np.uint8))
@@ -563,7 +572,7 @@ def test_image_size_mismatch_and_missing_image(scene, tmp_path):
 
 
 def test_cli_writes_the_layout(scene, tmp_path):
-    colmap.write_model(scene.model, tmp_path / "sparse", fmt="txt")
+    colmap_model.write_model(scene.model, tmp_path / "sparse", fmt="txt")
     write_images(scene, tmp_path / "images")
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "ds_pmnet_jax.data.colmap", str(tmp_path / "sparse"), str(tmp_path / "images")]
@@ -577,7 +586,7 @@ def test_cli_writes_the_layout(scene, tmp_path):
     assert sorted(p.name for p in (out / "cams").iterdir()) == [f"{k:08d}_cam.txt" for k in range(n)]
     pairs = io.read_pair(out / "pair.txt")
     assert len(pairs) == n and all(len(src) <= 2 for _, src in pairs)
-    views = colmap.build_views(colmap.read_model(tmp_path / "sparse"), max_sources=2, margin=0.1)
+    views = colmap.build_views(colmap_model.read_model(tmp_path / "sparse"), max_sources=2, margin=0.1)
     assert [[s for s, _ in src] for _, src in pairs] == [[s for s, _ in src] for _, src in views.pairs]
     for k, name in enumerate(sorted(NAMES)):
         cam = io.read_cam(out / "cams" / f"{k:08d}_cam.txt")
@@ -588,6 +597,6 @@ def test_cli_writes_the_layout(scene, tmp_path):
     # Errors exit 1 with the message, and a non-empty OUT_DIR is refused.
     again = subprocess.run(cmd + ["--no-progress"], **opts)
     assert again.returncode == 1 and "not empty" in again.stderr
-    colmap.write_model(distorted_model(scene), tmp_path / "sparse", fmt="txt")
+    colmap_model.write_model(distorted_model(scene), tmp_path / "sparse", fmt="txt")
     bad = subprocess.run(cmd + ["--overwrite"], **opts)
     assert bad.returncode == 1 and "image_undistorter" in bad.stderr and "cameras.txt" in bad.stderr

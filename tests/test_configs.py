@@ -95,7 +95,7 @@ def test_ablation_configs_differ_only_in_the_two_sampler_switches():
     for name, (propagation, perturbation) in ABLATIONS.items():
         assert (flat[name]["model.propagation"], flat[name]["model.perturbation"]) == (propagation, perturbation)
     assert set(ABLATIONS.values()) == set(itertools.product(("plane_flow", "fixed"), ("laplace", "uniform")))
-    assert _load("ablation_full") == _load("synthetic_cpu")
+    assert _load("ablation_full") == _load("synthetic_testbed")
 
 
 def test_dtu_config_has_the_papers_recipe():

@@ -73,7 +73,7 @@ def converted(tmp_path_factory):
     sys.meta_path.insert(0, finder)
     try:
         rc = convert.main([str(shared_path(*_REF, "model_000007.ckpt")), str(out),
-                           "--config", str(REPO_ROOT / "configs" / "patchmatchnet_dtu.py")])
+                           "--config", str(REPO_ROOT / "configs" / "patchmatchnet_dtu_eval.py")])
     finally:
         sys.meta_path.remove(finder)
     assert rc == 0

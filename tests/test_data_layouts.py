@@ -319,7 +319,7 @@ def test_test_folder_scenes_and_errors(tmp_path):
     with pytest.raises(ValueError, match=r"00000001_cam\.txt, line 2"):
         ds[0]
     (tmp_path / "root" / "c" / "images" / "00000002.png").unlink()
-    with pytest.raises(ValueError, match=r"00000002\.jpg\|png: image missing"):
+    with pytest.raises(layouts.ViewError, match=r"00000002\.jpg: image missing"):
         ds[2]
     with pytest.raises(IndexError):
         ds[3]
@@ -710,7 +710,7 @@ def test_test_folder_views_of_different_sizes(tmp_path):
     K1[:2] *= 2
     io.write_image(tmp_path / "s" / "images" / "00000001.png", np.zeros((48, 64, 3), np.uint8))
     io.write_cam(tmp_path / "s" / "cams" / "00000001_cam.txt", Es[1], K1, 5.0, 15.0)
-    with pytest.raises(ValueError, match="views differ in size"):
+    with pytest.raises(ValueError, match="views of different sizes need height and width"):
         layouts.TestFolderDataset(tmp_path / "s", num_views=2)[0]
     s = layouts.TestFolderDataset(tmp_path / "s", num_views=2, height=16, width=24)[0]
     np.testing.assert_array_equal(s["view_ids"], [0, 1])

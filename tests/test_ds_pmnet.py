@@ -12,7 +12,7 @@ import pytest
 import scipy.ndimage
 import scipy.stats
 
-from ds_pmnet_jax import checkpoints, costs, samplers
+from ds_pmnet_jax import checkpoints, costs, geometry, samplers
 from ds_pmnet_jax.data import synthetic
 from ds_pmnet_jax.losses import ds_pmnet_loss
 from ds_pmnet_jax.models.ds_pmnet import DSPMNet, DSPMNetConfig, expected_index_confidence
@@ -87,6 +87,36 @@ def test_groupwise_correlation_matches_numpy():
     np.testing.assert_allclose(first, np.moveaxis(expected, -1, 1), atol=1e-6)
     with pytest.raises(ValueError, match="divide"):
         costs.groupwise_correlation_cf(jnp.asarray(ref), jnp.asarray(warped), 3)
+
+
+def test_weighted_view_aggregation_matches_numpy():
+    """``sum_i w_i S_i / (sum_i w_i + eps)`` from the per-view step, in both cost layouts, with
+    the weight net's output passed through."""
+    rng = np.random.default_rng(4)
+    B, D, H, W, C, G, S = 1, 3, 4, 5, 8, 4, 3
+    ref = jnp.asarray(rng.normal(size=(B, H, W, C)), jnp.float32)
+    src = jnp.asarray(rng.normal(size=(S, B, H, W, C)), jnp.float32)
+    depth = jnp.asarray(rng.uniform(2.0, 3.0, (B, D, H, W)), jnp.float32)
+    K = jnp.asarray([[[6.0, 0.0, 2.0], [0.0, 6.0, 1.5], [0.0, 0.0, 1.0]]], jnp.float32)
+    E_ref = jnp.eye(4, dtype=jnp.float32)[None]
+    E_src = jnp.tile(E_ref, (S, 1, 1, 1)).at[:, 0, 0, 3].set(jnp.asarray([0.1, -0.2, 0.3]))
+    weights = rng.uniform(0.1, 1.0, (S, B, H, W)).astype(np.float32)
+    sims = [np.asarray(costs.groupwise_correlation(ref, geometry.warp_features(src[v], depth, K, E_ref, K, E_src[v],
+                                                                                 xnp=jnp)[0], G)) for v in range(S)]
+    for layout in ("groups_last", "groups_first"):
+        carry = (0.0, 0.0)
+        for v in range(S):
+            carry, (w, aux) = costs.add_weighted_view(carry, ref, src[v], depth, K, E_ref, K, E_src[v], G,
+                                                      lambda cost, v=v: (jnp.asarray(weights[v]), cost), layout=layout)
+            np.testing.assert_array_equal(w, weights[v])
+            cost = np.asarray(aux) if layout == "groups_last" else np.moveaxis(np.asarray(aux), 1, -1)
+            np.testing.assert_allclose(cost, sims[v], atol=1e-6)
+        for eps in (0.0, 1e-5):
+            got = np.asarray(costs.weighted_view_mean(carry, eps, layout))
+            got = got if layout == "groups_last" else np.moveaxis(got, 1, -1)
+            num = sum(weights[v][:, None, :, :, None] * sims[v] for v in range(S))
+            want = num / (weights.sum(0)[:, None, :, :, None] + eps)
+            np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
 
 
 def test_decode_plane_flow_is_eq3():

@@ -34,7 +34,7 @@ from ds_pmnet_jax.data import io, layouts, synthetic
 from ds_pmnet_jax.models.ds_pmnet import DSPMNetConfig
 from ds_pmnet_jax.models.patchmatchnet import PatchmatchNetConfig, params_from_state_dict
 
-CONFIG = str(REPO_ROOT / "configs" / "patchmatchnet_dtu.py")
+CONFIG = str(REPO_ROOT / "configs" / "patchmatchnet_dtu_eval.py")
 # Thresholds for 64x80 synthetic scenes (scene units, a depth range of ~2.5 to 8): the DTU
 # preset's photo 0.8 / 3 consistent views would keep almost nothing at this size.
 OVERRIDES = ["fusion.photo_threshold=0.3", "fusion.min_consistent=1", "abs_thresholds=(0.1, 0.2)"]
@@ -288,6 +288,27 @@ def test_reader_matches_the_dataset_and_flow_grid(tmp_path):
     top = np.hypot(flow[..., 0], flow[..., 1]).max()
     np.testing.assert_array_equal(grid[4:8, 6:12], viz.flow_to_color(flow[4], top))
     np.testing.assert_array_equal(grid[4:8, 12:18], 0)
+
+
+def test_training_and_evaluation_read_a_real_frame_to_the_same_arrays(tmp_path):
+    # The real-frame recipe's training data (configs/hololens_finetune.py through train.py's own
+    # dataset and batch preparation) and evaluate.py's reader at the same size and view count give
+    # the same arrays for frame 10, whose two best sources (15, 16) are both in the training split.
+    from ds_pmnet_jax import train, training
+
+    scene = shared_path("data", "dvmvs_hololens")
+    cfg = config_lib.load_config(REPO_ROOT / "configs" / "hololens_finetune.py", [f"data.root={scene}"])
+    train_ds, _ = train.build_datasets(cfg, tmp_path)
+    index = [ref for _, ref in train_ds.items()].index(10)
+    sample = train_ds[index]
+    trained = train.prepare_sample(sample, cfg.data.use_object_mask)
+    ecfg = evaluate.EvalConfig(num_views=cfg.data.num_views, height=cfg.data.height, width=cfg.data.width)
+    evaluated = evaluate._reader(ecfg, scene).load(10)
+    assert list(evaluated["view_ids"]) == list(sample["view_ids"]) == [10, 15, 16]
+    assert trained["images"].shape == (3, 176, 264, 3)
+    for k in training.BATCH_KEYS:
+        np.testing.assert_array_equal(trained[k], evaluated[k], err_msg=k)
+    assert evaluated["mask"].mean() > 0.5  # real GT, mostly valid
 
 
 def test_reader_takes_the_depth_line_convention(tmp_path):

@@ -5,6 +5,7 @@ The references take NCHW inputs and OIHW / OIDHW / [in, out, kH, kW] weights, ex
 module (HWIO = OIHW.transpose(2, 3, 1, 0), etc.) and the padding/stride/dilation semantics.
 """
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -185,6 +186,37 @@ def test_pointwise_channels_first_block_is_conv3d_bn_relu():
     np.testing.assert_allclose(np.moveaxis(np.asarray(got), 1, -1), want, rtol=1e-5, atol=1e-5)
     for key in ("mean", "var"):
         np.testing.assert_allclose(got_upd["batch_stats"]["bn"][key], want_upd["batch_stats"]["bn"][key], rtol=1e-5)
+
+
+class _ChainCaller(nn.Module):
+    channels_first: bool = False
+
+    @nn.compact
+    def __call__(self, x, train=False):
+        return layers.pointwise_chain(x, (6, 3), ("first", "second"), train, channels_first=self.channels_first)
+
+
+def test_pointwise_chain_layers_belong_to_the_caller_in_both_layouts():
+    """The chain's layers are the caller's (paths ``first/conv/kernel``, ``first/bn/...``), with
+    the same variables and outputs channels last and channels first."""
+    x = jnp.asarray(np.random.default_rng(12).normal(1.0, 2.0, size=(2, 3, 4, 5, 4)), jnp.float32)
+    xc = jnp.moveaxis(x, -1, 1)
+    last, first = _ChainCaller(False), _ChainCaller(True)
+    variables = last.init(jax.random.key(0), x)
+    assert set(variables["params"]) == {"first", "second"}
+    assert variables["params"]["first"]["conv"]["kernel"].shape == (1, 1, 1, 4, 6)
+    assert variables["params"]["second"]["conv"]["kernel"].shape == (1, 1, 1, 6, 3)
+    cf_vars = first.init(jax.random.key(0), xc)
+    assert jax.tree_util.tree_structure(cf_vars) == jax.tree_util.tree_structure(variables)
+    for a, b in zip(jax.tree_util.tree_leaves(cf_vars), jax.tree_util.tree_leaves(variables)):
+        np.testing.assert_array_equal(a, b)
+    want = layers.Conv3dBnReLU(3, 1, 1, 0).apply(
+        {c: v["second"] for c, v in variables.items()},
+        layers.Conv3dBnReLU(6, 1, 1, 0).apply({c: v["first"] for c, v in variables.items()}, x))
+    np.testing.assert_array_equal(last.apply(variables, x), want)
+    np.testing.assert_allclose(np.moveaxis(np.asarray(first.apply(variables, xc)), 1, -1), want, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="one name per layer"):
+        _ChainCaller().init(jax.random.key(0), x, method=lambda m, x: layers.pointwise_chain(x, (6, 3), ("a",)))
 
 
 def test_depth_block_size_is_the_largest_divisor():

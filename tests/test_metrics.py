@@ -246,3 +246,33 @@ def test_summary_table_and_files(tmp_path):
     assert csv_path.read_text() == csv_text and md_path.read_text() == md_text
     csv_path, _ = M.write_summary(rows, tmp_path / "auto")
     assert csv_path.read_text().split("\n")[0] == "scan,acc,comp,n"
+
+
+def _isotonic_min_max(y):
+    """The isotonic fit by its min-max formula, ``max_{j<=i} min_{k>=i} mean(y[j..k])`` (O(n^3))."""
+    n = len(y)
+    return np.array([max(min(np.mean(y[j:k + 1]) for k in range(i, n)) for j in range(i + 1)) for i in range(n)])
+
+
+def test_isotonic_recalibration_is_the_least_squares_monotone_fit():
+    # By hand: the violator pair (1 at 0.1, 0 at 0.2) pools to 0.5, kept at both ends; the tie at
+    # 0.3 is one block (0.5).
+    knots, values = M.fit_isotonic([0.1, 0.2, 0.3, 0.3], [True, False, True, False])
+    np.testing.assert_allclose(knots, [0.1, 0.2, 0.3])
+    np.testing.assert_allclose(values, [0.5, 0.5, 0.5])
+    # Against the min-max formula on random outcomes at distinct predictions.
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        p = np.sort(rng.random(25))
+        y = rng.random(25) < p
+        knots, values = M.fit_isotonic(p, y)
+        np.testing.assert_allclose(M.apply_isotonic(p, knots, values), _isotonic_min_max(y.astype(float)),
+                                   atol=1e-12)
+    # Overconfident predictions (the event happens at a quarter of the stated rate): a map fitted
+    # on one half recalibrates the other half, whose ECE falls below 0.02.
+    p = rng.random(40000)
+    y = rng.random(40000) < p / 4
+    knots, values = M.fit_isotonic(p[:20000], y[:20000])
+    before = M.reliability(p[20000:], y[20000:])["ece"]
+    after = M.reliability(M.apply_isotonic(p[20000:], knots, values), y[20000:])["ece"]
+    assert before > 0.3 and after < 0.02, (before, after)

@@ -18,11 +18,11 @@ from conftest import REPO_ROOT
 
 from ds_pmnet_jax import checkpoints, evaluate, inference
 from ds_pmnet_jax import config as config_lib
-from ds_pmnet_jax.data import io, synthetic
+from ds_pmnet_jax.data import io, layouts, synthetic
 from ds_pmnet_jax.models.ds_pmnet import DSPMNetConfig
 from ds_pmnet_jax.models.patchmatchnet import PatchmatchNetConfig
 
-CONFIG = str(REPO_ROOT / "configs" / "patchmatchnet_dtu.py")
+CONFIG = str(REPO_ROOT / "configs" / "patchmatchnet_dtu_eval.py")
 H, W = 32, 48
 CFG = evaluate.EvalConfig(model=PatchmatchNetConfig(), num_views=3, fuse=False, pictures=False,
                           abs_thresholds=(0.5,))
@@ -414,14 +414,14 @@ def test_each_input_file_is_hashed_once_per_run_and_again_when_it_changes(tmp_pa
     out = tmp_path / "out"
     hashed = []
 
-    class CountingHashlib:  # inference's hashlib, counting the hashes of file contents
+    class CountingHashlib:  # the scene reader's hashlib, counting the hashes of file contents
         @staticmethod
         def sha256(data=b""):
             if data:
                 hashed.append(hashlib.sha256(data).hexdigest())
             return hashlib.sha256(data)
 
-    monkeypatch.setattr(inference, "hashlib", CountingHashlib)
+    monkeypatch.setattr(layouts, "hashlib", CountingHashlib)
     evaluate.run(CFG, WEIGHTS, [a], out, progress=False, log=lambda m: None)
     files = sorted((a / "cams").glob("*_cam.txt")) + sorted((a / "images").glob("*.png"))
     assert len(files) == 6 and sorted(hashed) == sorted(hashlib.sha256(f.read_bytes()).hexdigest() for f in files)

@@ -229,6 +229,39 @@ def test_flow_gather_fractional_offsets_match_scipy():
             np.testing.assert_allclose(out[b, m], ref, atol=1e-5)
 
 
+def test_flow_channels_round_trip_neighbour_major():
+    rng = np.random.default_rng(5)
+    x = rng.normal(size=(2, 4, 5, 6)).astype(np.float32)  # [B, H, W, 2M], M = 3
+    flow = np.asarray(s.flow_from_channels(jnp.asarray(x)))
+    assert flow.shape == (2, 3, 4, 5, 2)
+    for m in range(3):
+        np.testing.assert_array_equal(flow[:, m, ..., 0], x[..., 2 * m])  # channel 2i: x of neighbour i
+        np.testing.assert_array_equal(flow[:, m, ..., 1], x[..., 2 * m + 1])
+    np.testing.assert_array_equal(np.asarray(s.flow_to_channels(jnp.asarray(flow))), x)
+    with pytest.raises(ValueError, match="even"):
+        s.flow_from_channels(jnp.zeros((1, 2, 2, 3)))
+
+
+def test_read_at_neighbour_positions_is_the_flow_gather():
+    rng = np.random.default_rng(8)
+    field = jnp.asarray(rng.normal(size=(2, 6, 7, 3)), jnp.float32)
+    off = jnp.asarray(rng.uniform(-3, 3, (2, 4, 6, 7, 2)), jnp.float32)
+    pos = s.neighbour_positions(off)
+    ys, xs = np.mgrid[0:6, 0:7]
+    np.testing.assert_array_equal(np.asarray(pos), np.stack([xs, ys], -1).astype(np.float32) + np.asarray(off))
+    got = np.asarray(s.read_at(field, pos))  # [B, M, H, W, C]
+    for c in range(3):
+        np.testing.assert_array_equal(got[..., c], np.asarray(s.flow_gather(field[..., c], off)))
+    zeros = np.asarray(s.read_at(field, pos + 100.0, padding="zeros"))
+    np.testing.assert_array_equal(zeros, 0.0)
+
+
+def test_expected_index():
+    prob = jax.nn.softmax(jnp.asarray(np.random.default_rng(9).normal(size=(2, 5, 3, 4)), jnp.float32), axis=1)
+    want = np.einsum("k,bkhw->bhw", np.arange(5.0), np.asarray(prob, np.float64))
+    np.testing.assert_allclose(np.asarray(s.expected_index(prob)), want, rtol=1e-6)
+
+
 # ---------------------------------------------------------------------------------------------
 # Upsampling
 # ---------------------------------------------------------------------------------------------
@@ -277,6 +310,8 @@ def _public_cases():
         "stratified_from_uniform": (s.stratified_from_uniform, u),
         "flow_gather": (lambda o: s.flow_gather(field, o), offs),
         "flow_gather_field": (lambda f: s.flow_gather(f, offs), field),
+        "read_at": (lambda o: s.read_at(field[..., None], s.neighbour_positions(o)), offs),
+        "expected_index": (lambda x: s.expected_index(jax.nn.softmax(x, axis=1)), u),
         "upsample_nearest": (s.upsample_nearest, field),
         "upsample_bilinear": (s.upsample_bilinear, field),
         "sort_hypotheses": (s.sort_hypotheses, u),

@@ -69,10 +69,11 @@ def test_testbed_coarse_segment_is_within_dtu_range():
           f"\n  synthetic_cpu {old.height}x{old.width}:    {np.median(before):5.1f} px [{before.min():.1f}, "
           f"{before.max():.1f}]  {np.median(before_frac):.3f} [{before_frac.min():.3f}, {before_frac.max():.3f}]")
     assert 26.0 < np.median(dtu) < 31.0  # the figure the testbed is matched to
+    # The rig sets the fraction of the image the search spans; the pixel count also scales with
+    # the resolution, which the CPU budget sets (96 x 128: 4 to 6 px at 1/8 scale).
     assert dtu_frac.min() <= np.median(ours_frac) <= dtu_frac.max()
-    # Twice the old rig's pixels per hypothesis at least (48 hypotheses at level 1).
-    assert np.median(ours) >= 2 * np.median(before)
     assert not dtu_frac.min() <= np.median(before_frac) <= dtu_frac.max()
+    assert np.median(ours) > np.median(before)
 
 
 def test_testbed_scenes_vary_in_exposure_and_hold_out_their_validation_scenes():
@@ -107,3 +108,65 @@ def test_a_changed_generator_setting_is_not_served_old_scenes(tmp_path):
                            "data.synthetic.supersample=1", "data.synthetic.view_spacing_deg=5.0"])
     with pytest.raises(ValueError, match="view_spacing_deg"):
         train_lib._generate_synthetic(tmp_path, changed, progress=False)
+
+
+def _fake_run(workdir, root, synthetic_settings, lasts):
+    """A workdir as train.py leaves it: config.json naming ``root``, and validations in metrics.jsonl."""
+    import json
+
+    workdir.mkdir(parents=True)
+    cfg = {"model": {"propagation": "plane_flow", "perturbation": "laplace"},
+           "data": {"root": str(root), "synthetic": synthetic_settings}}
+    (workdir / "config.json").write_text(json.dumps(cfg))
+    records = [{"step": 10 * (i + 1), "train/loss": 1.0, "time": float(i)} for i in range(2)]
+    records += [{"step": 20, "time": 2.0, **last} for last in lasts]
+    (workdir / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+
+
+def test_testbed_report_priors_and_seed_rows(tmp_path, capsys):
+    # scripts/testbed_report.py: the constant prior against its closed form on a generated scene
+    # (validation = the training scene), seed rows as mean +- sample sd, the within-1 % ratio to
+    # the per-pixel prior, and runs on different data refused.
+    from conftest import script_module
+
+    report = script_module("testbed_report")
+    scene = synthetic.make_scene(synthetic.SceneConfig(height=24, width=32, num_views=2, seed=3, supersample=1))
+    root = tmp_path / "data"
+    for split in ("train", "val"):
+        synthetic.write_scene(scene, root / split / "s0")
+    ts, gts = [], []
+    for v in range(2):
+        gt = io.read_pfm(root / "train" / "s0" / "depth_gt" / f"{v:08d}.pfm").astype(np.float64)
+        cam = io.read_cam(root / "train" / "s0" / "cams" / f"{v:08d}_cam.txt")
+        dmin, dmax = cam.depth_min, cam.depth_max
+        ok = (gt >= dmin) & (gt <= dmax)
+        ts.append(geometry.depth_to_t(gt[ok], dmin, dmax))
+        gts.append((gt[ok], dmin, dmax))
+    t_const = np.median(np.concatenate(ts))
+    err = np.concatenate([np.abs(geometry.t_to_depth(t_const, lo, hi) - g) for g, lo, hi in gts])
+    priors = report.prior_metrics(root)
+    const = next(v for k, v in priors.items() if k.startswith("constant t prior"))
+    np.testing.assert_allclose(const["mae"], err.mean(), rtol=1e-5)
+
+    settings = {"seed": 0, "height": 24}
+    rows = {"full": [(0.40, 30.0), (0.42, 28.0), (0.44, 26.0)], "baseline": [(0.50, 20.0), (0.52, 24.0)]}
+    for name, values in rows.items():
+        for seed, (mae, within) in enumerate(values):
+            _fake_run(tmp_path / f"{name}_seed{seed}", root, settings,
+                      [{"val/mae": 9.0, "val/absrel": 0.5, "val/rel<0.01": 1.0, "val/rel<0.05": 2.0},
+                       {"val/mae": mae, "val/absrel": mae / 4, "val/rel<0.01": within, "val/rel<0.05": 50.0}])
+    runs = [report.run_records(tmp_path / f"{n}_seed{s}") for n, v in rows.items() for s in range(len(v))]
+    groups = report.seed_groups(runs)
+    assert groups["full"]["seeds"] == 3 and groups["baseline"]["seeds"] == 2
+    np.testing.assert_allclose(groups["full"]["val/mae"], (0.42, 0.02), rtol=1e-12)
+    np.testing.assert_allclose(groups["baseline"]["val/rel<0.01"], (22.0, np.sqrt(8.0)), rtol=1e-12)
+    text = report.seed_table(runs, prior_within=2.0)
+    assert "| full | 3 | 0.4200 ± 0.0200 |" in text and "| 14.0x |" in text  # 28 / 2
+    assert "| baseline | +0.0900 (0.0200) | -6.00 (2.83) |" in text
+    # --at-step: the validation at that step stands for the last (the fake records' steps are 20).
+    assert report.run_records(tmp_path / "full_seed1", at_step=20)["last"]["val/mae"] == 0.42
+    with pytest.raises(ValueError, match="no validation at step 100"):
+        report.run_records(tmp_path / "full_seed1", at_step=100)
+    _fake_run(tmp_path / "other", tmp_path / "elsewhere", settings, [{"val/mae": 1.0}])
+    assert report.main([str(tmp_path / "full_seed0"), str(tmp_path / "other")]) == 2
+    assert "did not train on the same data" in capsys.readouterr().err

@@ -40,6 +40,7 @@ resized with nearest-neighbour sampling consistent with the chosen convention.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import os
 import pathlib
 
@@ -63,7 +64,16 @@ __all__ = [
     "depth_in_range",
     "read_mask_png",
     "find_image",
+    "ViewError",
+    "StoredView",
+    "read_stored_view",
+    "read_cam_file",
+    "read_test_view",
+    "fit_views",
+    "map_fitter",
+    "read_reference_map",
     "TestFolderDataset",
+    "SceneReader",
     "DTUTrainDataset",
     "BlendedMVSDataset",
 ]
@@ -334,8 +344,36 @@ def find_image(folder, stem: str) -> pathlib.Path | None:
 
 
 # --------------------------------------------------------------------------------------------
-# sample assembly shared by the layouts
+# reading one view, and sample assembly shared by the layouts and SceneReader
 # --------------------------------------------------------------------------------------------
+
+
+class ViewError(ValueError):
+    """A view's input is unusable: ``file`` is the file being read, ``message`` why.
+
+    A ``ValueError`` whose text is ``"FILE: message"`` (or ``message`` when it starts with the
+    file already, as ``"FILE, line 12: ..."`` does), so a dataset's caller sees the file;
+    inference catches it to report the one view and go on with the others.
+    """
+
+    def __init__(self, file, message: str):
+        self.file = os.fspath(file)
+        self.message = message
+        super().__init__(message if message.startswith(self.file) else f"{self.file}: {message}")
+
+
+def guard(file, fn, *args, **kwargs):
+    """Run a reader; any failure becomes a :class:`ViewError` naming ``file``."""
+    try:
+        return fn(*args, **kwargs)
+    except ViewError:
+        raise
+    except FileNotFoundError as e:
+        raise ViewError(file, f"file missing ({e.strerror})") from e
+    except Exception as e:  # readers raise ValueError; cv2/OS errors are caught the same way
+        message = str(e) if isinstance(e, ValueError) else f"{type(e).__name__}: {e}"
+        prefix = f"{os.fspath(file)}: "  # the readers name the file themselves; ViewError names it once
+        raise ViewError(file, message[len(prefix):] if message.startswith(prefix) else message) from e
 
 
 @dataclasses.dataclass(frozen=True)
@@ -347,65 +385,121 @@ class _Entry:
 
 
 @dataclasses.dataclass(frozen=True)
-class _ViewFiles:
-    image: pathlib.Path
-    K: np.ndarray  # for the image as stored
+class StoredView:
+    """One view as stored: ``image`` uint8 ``[H0, W0, 3]`` read from ``path``, ``K`` ``[3, 3]``
+    float64 for that image, ``E`` ``[4, 4]`` float64 world->camera, ``depth_range`` (min, max)."""
+
+    path: pathlib.Path
+    image: np.ndarray
+    K: np.ndarray
     E: np.ndarray
     depth_range: tuple[float, float]
 
 
-def _assemble(
-    *,
-    scene: str,
-    ref_id: int,
-    view_ids: list[int],
-    views: list[_ViewFiles],
-    depth: np.ndarray | None,
-    object_mask: np.ndarray | None,
-    height: int | None,
-    width: int | None,
-    multiple: int,
-    half_pixel: bool,
-) -> dict:
-    images = [io.read_image(v.image) for v in views]
-    K = np.stack([v.K for v in views]).astype(np.float64)
-    E = np.stack([v.E for v in views]).astype(np.float64)
-    h0, w0 = images[0].shape[:2]
-    for name, a in (("depth", depth), ("mask", object_mask)):
-        if a is not None and a.shape[:2] != (h0, w0):
-            raise ValueError(f"{scene} view {ref_id}: {name} map is {a.shape[:2]}, image is {(h0, w0)}")
+def read_stored_view(image_path, cam: io.Camera, K=None) -> StoredView:
+    """The view of ``image_path`` with the camera ``cam`` (``K`` replaces its intrinsics, e.g.
+    scaled for another image size); an unreadable image is a :class:`ViewError` naming it."""
+    image = guard(image_path, io.read_image, image_path)
+    return StoredView(pathlib.Path(image_path), image, cam.intrinsic if K is None else K, cam.extrinsic,
+                      (cam.depth_min, cam.depth_max))
+
+
+def _crop_box(image_shape, multiple: int, path) -> tuple[int, int, int, int]:
+    try:
+        return centre_crop_box(*image_shape, multiple)
+    except ValueError as e:
+        raise ViewError(path, str(e)) from None
+
+
+def map_fitter(image_shape: tuple[int, int], path, *, height: int | None, width: int | None, multiple: int,
+               half_pixel: bool):
+    """The function that brings a ``[H0, W0]`` map of a reference stored at ``image_shape``
+    (GT depth, mask) to the network's size as :func:`fit_views` brings its image (nearest);
+    ``path`` is the image, named by the :class:`ViewError` of one too small to crop."""
     if height is not None:
-        stacked, K, depth = resize_views(images, K, depth, height, width, half_pixel=half_pixel)
-        if object_mask is not None:
-            object_mask = resize_nearest(object_mask, height, width, half_pixel=half_pixel)
-    else:
-        sizes = {im.shape[:2] for im in images}
-        if len(sizes) != 1:
-            raise ValueError(f"{scene} view {ref_id}: views differ in size {sorted(sizes)}; pass height and width")
-        stacked = np.stack(images)
-        try:
-            top, left, h, w = centre_crop_box(*stacked.shape[1:3], multiple)
-        except ValueError as e:
-            raise ValueError(f"{scene} view {ref_id}: {e}") from None
-        stacked, K, depth = crop_views(stacked, K, depth, top, left, h, w)
-        if object_mask is not None:
-            object_mask = object_mask[top : top + h, left : left + w]
+        return lambda a: resize_nearest(a, height, width, half_pixel=half_pixel)
+    top, left, h, w = _crop_box(image_shape, multiple, path)
+    return lambda a: np.asarray(a)[top : top + h, left : left + w]
+
+
+def fit_views(views: list[StoredView], view_ids: list[int], *, height: int | None, width: int | None, multiple: int,
+              half_pixel: bool):
+    """Bring the views to the network's size, the one rule of training, evaluation and
+    inference: a resize to ``(height, width)`` (:func:`resize_views`), or, with ``height`` None,
+    the centre crop to a multiple of ``multiple`` (:func:`centre_crop_box`; the views must share
+    one size).
+
+    Returns:
+      ``(images uint8 [V, H, W, 3], K float64 [V, 3, 3], prepare)``; ``prepare`` brings a
+      ``[H0, W0]`` map of the reference (GT depth, mask) to ``[H, W]`` the same way
+      (:func:`map_fitter`).
+
+    Raises:
+      ViewError: naming the image that does not fit (a source of another size, or an image
+        smaller than ``multiple``).
+    """
+    images = [v.image for v in views]
+    K = np.stack([v.K for v in views]).astype(np.float64)
+    (h0, w0), ref_id = images[0].shape[:2], view_ids[0]
+    prepare = map_fitter((h0, w0), views[0].path, height=height, width=width, multiple=multiple,
+                         half_pixel=half_pixel)
+    if height is not None:
+        stacked, K, _ = resize_views(images, K, None, height, width, half_pixel=half_pixel)
+        return stacked, K, prepare
+    for vid, view in zip(view_ids[1:], views[1:]):
+        if view.image.shape[:2] != (h0, w0):
+            h, w = view.image.shape[:2]
+            raise ViewError(view.path, f"source view {vid} is {w}x{h}, the reference {ref_id} {w0}x{h0}; views "
+                            "of different sizes need height and width (a resize)")
+    stacked, K, _ = crop_views(np.stack(images), K, None, *_crop_box((h0, w0), multiple, views[0].path))
+    return stacked, K, prepare
+
+
+def read_reference_map(path: pathlib.Path, read, image_shape: tuple[int, int], what: str, hint: str = ""):
+    """``read(path)`` of a map of the reference (GT depth, mask), None without the file; a map
+    whose size is not the stored image's ``image_shape`` is a :class:`ViewError` naming it."""
+    if not path.is_file():
+        return None
+    value = guard(path, read, path)
+    if value.shape != tuple(image_shape):
+        raise ViewError(path, f"{what} is {value.shape}, the image is {tuple(image_shape)}{hint}")
+    return value
+
+
+def _sample(*, scene: str, ref_id: int, view_ids, stacked: np.ndarray, K: np.ndarray, views: list[StoredView],
+            depth_gt: np.ndarray | None, object_mask: np.ndarray | None) -> dict:
+    """The sample dict (module docstring) of fitted views; ``depth_gt`` and ``object_mask`` are
+    at the fitted size (None: absent)."""
     H, W = stacked.shape[1:3]
     dmin, dmax = views[0].depth_range
-    depth_gt = np.zeros((H, W), np.float32) if depth is None else clean_depth(depth)
-    mask = depth_in_range(depth_gt, dmin, dmax)
+    depth_gt = np.zeros((H, W), np.float32) if depth_gt is None else clean_depth(depth_gt)
     return {
         "images": stacked.astype(np.float32) / np.float32(255.0),
         "K": K.astype(np.float32),
-        "E": E.astype(np.float32),
+        "E": np.stack([v.E for v in views]).astype(np.float64).astype(np.float32),
         "depth_range": np.array([dmin, dmax], np.float32),
         "depth_gt": depth_gt,
-        "mask": mask,
+        "mask": depth_in_range(depth_gt, dmin, dmax),
         "object_mask": np.ones((H, W), bool) if object_mask is None else np.asarray(object_mask, bool),
         "view_ids": np.array(view_ids, np.int32),
         "scene": scene,
         "ref_id": int(ref_id),
     }
+
+
+def _assemble(*, scene: str, ref_id: int, view_ids: list[int], views: list[StoredView], depth: np.ndarray | None,
+              object_mask: np.ndarray | None, height: int | None, width: int | None, multiple: int,
+              half_pixel: bool) -> dict:
+    """The sample of stored views and the reference's stored-size maps (None: absent)."""
+    h0, w0 = views[0].image.shape[:2]
+    for name, a in (("depth", depth), ("mask", object_mask)):
+        if a is not None and a.shape[:2] != (h0, w0):
+            raise ValueError(f"{scene} view {ref_id}: {name} map is {a.shape[:2]}, image is {(h0, w0)}")
+    stacked, K, prepare = fit_views(views, view_ids, height=height, width=width, multiple=multiple,
+                                    half_pixel=half_pixel)
+    return _sample(scene=scene, ref_id=ref_id, view_ids=view_ids, stacked=stacked, K=K, views=views,
+                   depth_gt=None if depth is None else prepare(depth),
+                   object_mask=None if object_mask is None else prepare(object_mask))
 
 
 class _Base:
@@ -472,9 +566,7 @@ class _Base:
         raise NotImplementedError
 
     def _cam(self, path: pathlib.Path) -> io.Camera:
-        if not path.is_file():
-            raise ValueError(f"{path}: camera file missing")
-        return io.read_cam(path, num_depth=self.num_depth, convention=self.depth_line)
+        return read_cam_file(path, num_depth=self.num_depth, depth_line=self.depth_line)
 
 
 def parse_view_ids(spec: str) -> list[int]:
@@ -497,11 +589,31 @@ def parse_view_ids(spec: str) -> list[int]:
     return ids
 
 
-def _find_image(folder: pathlib.Path, stem: str) -> pathlib.Path:
-    found = find_image(folder, stem)
-    if found is None:
-        raise ValueError(f"{folder / stem}.jpg|png: image missing")
-    return found
+def read_cam_file(path: pathlib.Path, *, num_depth: int, depth_line: str) -> io.Camera:
+    """``io.read_cam`` of ``path``; a missing or unreadable file is a :class:`ViewError`."""
+    if not path.is_file():
+        raise ViewError(path, "camera file missing")
+    return guard(path, io.read_cam, path, num_depth=num_depth, convention=depth_line)
+
+
+def read_test_view(scene_dir: pathlib.Path, vid: int, *, cams_dir: str, images_dir: str, num_depth: int,
+                   depth_line: str) -> StoredView:
+    """View ``vid`` of a scene in the test layout (its cam, then its image); raises
+    :class:`ViewError` naming the file that is missing or unreadable."""
+    cam = read_cam_file(scene_dir / cams_dir / f"{vid:08d}_cam.txt", num_depth=num_depth, depth_line=depth_line)
+    folder = scene_dir / images_dir
+    path = find_image(folder, f"{vid:08d}")
+    if path is None:
+        raise ViewError(folder / f"{vid:08d}.jpg", "image missing (no .jpg, .png or .jpeg)")
+    return read_stored_view(path, cam)
+
+
+def gt_depth_path(scene_dir: pathlib.Path, vid: int) -> pathlib.Path:
+    return scene_dir / "depth_gt" / f"{vid:08d}.pfm"
+
+
+def object_mask_path(scene_dir: pathlib.Path, vid: int) -> pathlib.Path:
+    return scene_dir / "masks" / f"{vid:08d}.png"
 
 
 # --------------------------------------------------------------------------------------------
@@ -591,26 +703,194 @@ class TestFolderDataset(_Base):
             self._add_pairs(name, io.read_pair(d / "pair.txt"))
         if self.require_gt:
             for e in self.entries:
-                p = self.scene_dirs[e.scene] / "depth_gt" / f"{e.ref_id:08d}.pfm"
+                p = gt_depth_path(self.scene_dirs[e.scene], e.ref_id)
                 if not p.is_file():
                     raise ValueError(f"{p}: GT depth missing (require_gt=True)")
 
     def _load(self, entry: _Entry, view_ids: list[int]) -> dict:
         d = self.scene_dirs[entry.scene]
-        views = []
-        for vid in view_ids:
-            cam = self._cam(d / self.cams_dir / f"{vid:08d}_cam.txt")
-            views.append(_ViewFiles(_find_image(d / self.images_dir, f"{vid:08d}"), cam.intrinsic, cam.extrinsic,
-                                    (cam.depth_min, cam.depth_max)))
-        depth_path = d / "depth_gt" / f"{entry.ref_id:08d}.pfm"
-        depth = io.read_pfm(depth_path) if depth_path.is_file() else None
-        if depth is not None and depth.ndim != 2:
-            raise ValueError(f"{depth_path}: GT depth must have one channel")
-        mask_path = d / "masks" / f"{entry.ref_id:08d}.png"
-        object_mask = read_mask_png(mask_path) if mask_path.is_file() else None
+        views = [read_test_view(d, vid, cams_dir=self.cams_dir, images_dir=self.images_dir, num_depth=self.num_depth,
+                                depth_line=self.depth_line) for vid in view_ids]
+        shape = views[0].image.shape[:2]
+        depth = read_reference_map(gt_depth_path(d, entry.ref_id), io.read_pfm, shape, "GT depth",
+                                   " (one channel expected)")
+        object_mask = read_reference_map(object_mask_path(d, entry.ref_id), read_mask_png, shape, "mask")
         return _assemble(scene=entry.scene, ref_id=entry.ref_id, view_ids=view_ids, views=views, depth=depth,
                          object_mask=object_mask, height=self.height, width=self.width,
                          multiple=self.multiple, half_pixel=self.half_pixel)
+
+
+class SceneReader:
+    """One scene folder in the test layout, read view by view for inference and evaluation.
+
+    It reads views with :class:`TestFolderDataset`'s functions and rules (:func:`read_test_view`,
+    :func:`fit_views`, :func:`read_reference_map`), and adds failure isolation: an unusable view
+    raises :class:`ViewError` naming the file and is remembered for the run; an unusable source
+    is replaced by the next one pair.txt lists; an unreadable GT map costs only the GT outputs.
+
+    Args:
+      scene_dir: the folder holding ``pair.txt``.
+      num_views: V, reference included.
+      height, width: resize every view to this size (multiples of 8), or None to keep the size
+        and centre-crop to a multiple of 8.
+      cams_dir, images_dir, num_depth, half_pixel, multiple, depth_line: as for
+        :class:`TestFolderDataset`.
+      views: only these reference views (pair.txt order is kept); default every listed view.
+      digests: a ``{(path, mtime, size): SHA-256}`` memo to share with the other readers of one
+        run (the pre-run check of ``made_by`` records and the run itself), so each input file is
+        hashed once; a new one when None.
+
+    Raises:
+      ValueError: no such folder, an unreadable ``pair.txt`` (the whole scene is unusable), or an
+        unknown ``depth_line``.
+    """
+
+    def __init__(self, scene_dir, *, num_views: int, height: int | None = None, width: int | None = None,
+                 cams_dir: str = "cams", images_dir: str = "images", num_depth: int = 192,
+                 half_pixel: bool = False, multiple: int = 8, views=None, depth_line: str = "auto",
+                 digests: dict | None = None):
+        self.depth_line = io.check_depth_line(depth_line)
+        self.scene_dir = pathlib.Path(scene_dir)
+        if not self.scene_dir.is_dir():
+            raise ValueError(f"{self.scene_dir}: not a folder")
+        if num_views < 1:
+            raise ValueError(f"num_views must be >= 1, got {num_views}")
+        check_target_size(height, width, multiple)
+        self.name = self.scene_dir.name
+        self.num_views, self.height, self.width = int(num_views), height, width
+        self.cams_dir, self.images_dir = cams_dir, images_dir
+        self.num_depth, self.half_pixel, self.multiple = int(num_depth), bool(half_pixel), int(multiple)
+        if not (self.scene_dir / "pair.txt").is_file():
+            raise ValueError(f"{self.scene_dir / 'pair.txt'}: not found (not a scene folder)")
+        self.pairs = io.read_pair(self.scene_dir / "pair.txt")
+        self.sources = {int(ref): [int(s) for s, _ in src] for ref, src in self.pairs}
+        self._refs = None
+        if views:
+            unknown = sorted(set(int(v) for v in views) - set(self.sources))
+            if unknown:
+                raise ValueError(f"{self.scene_dir / 'pair.txt'}: no reference view {unknown} "
+                                 f"(it lists {len(self.sources)} views)")
+            wanted = set(int(v) for v in views)
+            self._refs = [int(ref) for ref, _ in self.pairs if int(ref) in wanted]
+        self._bad: dict[int, ViewError] = {}  # views found unusable in this run, with the reason
+        # A source file feeds up to num_views views' records, and a rerun checks those records
+        # before it records again: one hash per file and run.
+        self._digests = {} if digests is None else digests
+
+    @property
+    def view_ids(self) -> list[int]:
+        """Reference view ids in pair.txt order (only those of ``views`` when it was given)."""
+        return list(self._refs) if self._refs is not None else [int(ref) for ref, _ in self.pairs]
+
+    def file_digest(self, path: pathlib.Path) -> str:
+        """SHA-256 (hex) of a file of the scene, hashed once per run while it is unchanged."""
+        stat = path.stat()
+        key = (str(path), stat.st_mtime_ns, stat.st_size)
+        if key not in self._digests:
+            self._digests[key] = hashlib.sha256(path.read_bytes()).hexdigest()
+        return self._digests[key]
+
+    def image_path(self, vid: int) -> pathlib.Path:
+        folder = self.scene_dir / self.images_dir
+        found = find_image(folder, f"{vid:08d}")
+        if found is None:
+            raise ViewError(folder / f"{vid:08d}.jpg", "image missing (no .jpg, .png or .jpeg)")
+        return found
+
+    def gt_path(self, vid: int) -> pathlib.Path:
+        return gt_depth_path(self.scene_dir, vid)
+
+    def mask_path(self, vid: int) -> pathlib.Path:
+        return object_mask_path(self.scene_dir, vid)
+
+    def _view(self, vid: int) -> StoredView:
+        if vid in self._bad:
+            raise self._bad[vid]
+        try:
+            return read_test_view(self.scene_dir, vid, cams_dir=self.cams_dir, images_dir=self.images_dir,
+                                  num_depth=self.num_depth, depth_line=self.depth_line)
+        except ViewError as e:
+            self._bad[vid] = e
+            raise
+
+    def _prepare(self, ref_id: int, image_shape: tuple[int, int]):
+        return map_fitter(image_shape, self.image_path(ref_id), height=self.height, width=self.width,
+                          multiple=self.multiple, half_pixel=self.half_pixel)
+
+    def _reference_map(self, path, ref_id: int, image_shape, read, what: str, hint: str = ""):
+        image_shape = tuple(image_shape) if image_shape is not None else self._view(ref_id).image.shape[:2]
+        value = read_reference_map(path, read, image_shape, what, hint)
+        return None if value is None else self._prepare(ref_id, image_shape)(value)
+
+    def depth_gt(self, ref_id: int, image_shape: tuple[int, int] | None = None) -> np.ndarray | None:
+        """The reference's GT depth at the network's size, ``[H, W]`` float32 with 0 = invalid,
+        or None without a ``depth_gt`` file.
+
+        ``image_shape`` is the stored reference image's ``(H0, W0)`` (read from the image when
+        not given). Raises ``ViewError`` naming the file when it is unreadable, has more than one
+        channel, or differs in size from the image.
+        """
+        depth = self._reference_map(self.gt_path(ref_id), ref_id, image_shape, io.read_pfm, "GT depth",
+                                    " (one channel expected)")
+        return None if depth is None else clean_depth(depth)
+
+    def object_mask(self, ref_id: int, image_shape: tuple[int, int] | None = None) -> np.ndarray | None:
+        """The reference's ``masks/`` object mask (``> 127`` is object) at the network's size,
+        ``[H, W]`` bool, or None without one. Raises ``ViewError`` like :meth:`depth_gt`."""
+        mask = self._reference_map(self.mask_path(ref_id), ref_id, image_shape, read_mask_png, "mask")
+        return None if mask is None else np.asarray(mask, bool)
+
+    def usable_sources(self, ref_id: int, notes: list[str] | None = None) -> list[int]:
+        """The first ``num_views - 1`` usable pair.txt sources of ``ref_id`` (unusable ones are
+        skipped and noted; too few usable ones repeat cyclically, best first)."""
+        need = self.num_views - 1
+        if need == 0:
+            return []
+        listed = self.sources.get(ref_id, [])
+        if not listed:
+            raise ViewError(self.scene_dir / "pair.txt", f"view {ref_id} has no source views in pair.txt")
+        usable = []
+        for sid in listed:
+            if len(usable) == need:
+                break
+            try:
+                self._view(sid)
+            except ViewError as e:
+                if notes is not None:
+                    notes.append(f"view {ref_id}: source {sid} skipped ({e.file}: {e.message})")
+                continue
+            usable.append(sid)
+        if not usable:
+            raise ViewError(self.scene_dir / "pair.txt", f"view {ref_id}: none of its sources {listed} is usable")
+        return [usable[i % len(usable)] for i in range(need)]
+
+    def load(self, ref_id: int, notes: list[str] | None = None) -> dict:
+        """The sample of ``ref_id``: :class:`TestFolderDataset`'s keys and arrays, except that
+        ``object_mask`` is None without a mask file, plus ``image_uint8`` (the reference as fed,
+        ``[H, W, 3]``), ``ref_K64`` / ``ref_E64`` / ``ref_depth_range64`` (its camera in full
+        precision, for the cam file written with the maps) and ``gt_error``.
+
+        ``gt_error`` is None, or the ``ViewError`` of an unreadable ``depth_gt`` map (then
+        ``depth_gt`` is all 0 and ``mask`` all False). Raises ``ViewError`` for an unusable view.
+        """
+        ref = self._view(ref_id)
+        view_ids = [ref_id] + self.usable_sources(ref_id, notes)
+        views = [ref] + [self._view(v) for v in view_ids[1:]]
+        stacked, K, prepare = fit_views(views, view_ids, height=self.height, width=self.width,
+                                        multiple=self.multiple, half_pixel=self.half_pixel)
+        shape = ref.image.shape[:2]
+        object_mask = self.object_mask(ref_id, shape)
+        depth_gt, gt_error = None, None
+        try:
+            depth_gt = self.depth_gt(ref_id, shape)
+        except ViewError as e:  # only the GT-dependent outputs are lost
+            gt_error = e
+        sample = _sample(scene=self.name, ref_id=ref_id, view_ids=view_ids, stacked=stacked, K=K, views=views,
+                         depth_gt=depth_gt, object_mask=object_mask)
+        sample.update(object_mask=object_mask, image_uint8=stacked[0], ref_K64=K[0].copy(),
+                      ref_E64=np.asarray(ref.E, np.float64).copy(),
+                      ref_depth_range64=tuple(float(x) for x in ref.depth_range), gt_error=gt_error)
+        return sample
 
 
 class DTUTrainDataset(_Base):
@@ -721,9 +1001,9 @@ class DTUTrainDataset(_Base):
             cam = self._cam(self.cams / "train" / f"{vid:08d}_cam.txt")
             image = self.root / "Rectified" / f"{entry.scene}_train" / f"rect_{vid + 1:03d}_{entry.light}_r5000.png"
             if not image.is_file():
-                raise ValueError(f"{image}: image missing")
+                raise ViewError(image, "image missing")
             K = scale_intrinsics(cam.intrinsic, self.intrinsic_scale, self.intrinsic_scale)
-            views.append(_ViewFiles(image, K, cam.extrinsic, (cam.depth_min, cam.depth_max)))
+            views.append(read_stored_view(image, cam, K))
         depth, mask = self._depth(entry.scene, entry.ref_id)
         return _assemble(scene=entry.scene, ref_id=entry.ref_id, view_ids=view_ids, views=views, depth=depth,
                          object_mask=mask, height=self.height, width=self.width, multiple=self.multiple,
@@ -772,8 +1052,8 @@ class BlendedMVSDataset(_Base):
             cam = self._cam(d / "cams" / f"{vid:08d}_cam.txt")
             image = d / "blended_images" / f"{vid:08d}{suffix}.jpg"
             if not image.is_file():
-                raise ValueError(f"{image}: image missing")
-            views.append(_ViewFiles(image, cam.intrinsic, cam.extrinsic, (cam.depth_min, cam.depth_max)))
+                raise ViewError(image, "image missing")
+            views.append(read_stored_view(image, cam))
         depth_path = d / "rendered_depth_maps" / f"{entry.ref_id:08d}.pfm"
         if not depth_path.is_file():
             raise ValueError(f"{depth_path}: GT depth missing")

@@ -163,7 +163,7 @@ def expected_index_confidence(prob: jax.Array, radius: int) -> jax.Array:
     """
     num = prob.shape[1]
     k = jnp.arange(num, dtype=prob.dtype)[None, :, None, None]
-    centre = jnp.round(jnp.sum(k * prob, axis=1, keepdims=True))
+    centre = jnp.round(samplers.expected_index(prob))[:, None]
     return jnp.sum(jnp.where(jnp.abs(k - centre) <= radius, prob, 0.0), axis=1)
 
 

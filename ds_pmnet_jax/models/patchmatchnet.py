@@ -46,7 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ds_pmnet_jax import costs, geometry, samplers
-from ds_pmnet_jax.layers import Conv3dBnReLU, ConvBnReLU, ConvTranspose2d, batch_norm, conv
+from ds_pmnet_jax.layers import ConvBnReLU, ConvTranspose2d, batch_norm, conv, pointwise_chain
 from ds_pmnet_jax.models.inputs import placeholder_inputs
 from ds_pmnet_jax.modules.features import FeaturePyramid
 
@@ -160,26 +160,19 @@ def sample_positions(pattern: np.ndarray, offsets: jax.Array, official: bool) ->
         official normalisation; otherwise keep ``p``.
 
     Returns:
-      ``[B, M, h, w, 2]`` pixel coordinates ``(x, y)`` for a border-clamped bilinear read.
+      ``[B, M, h, w, 2]`` pixel coordinates ``(x, y)`` for a border-clamped bilinear read
+      (``samplers.read_at``).
     """
-    batch, height, width, channels = offsets.shape
+    _, height, width, channels = offsets.shape
     num = pattern.shape[0]
     if channels != 2 * num:
         raise ValueError(f"offsets have {channels} channels, expected {2 * num}")
-    learned = offsets.reshape(batch, height, width, num, 2).transpose(0, 3, 1, 2, 4)
-    grid = geometry.pixel_grid(height, width, dtype=offsets.dtype, xnp=jnp)
-    pos = grid + (jnp.asarray(pattern, offsets.dtype)[None, :, None, None, :] + learned)
+    learned = samplers.flow_from_channels(offsets)
+    pos = samplers.neighbour_positions(jnp.asarray(pattern, offsets.dtype)[None, :, None, None, :] + learned)
     if official:
         size = jnp.asarray([width, height], offsets.dtype)
         pos = ((pos / ((size - 1.0) / 2.0) - 1.0) + 1.0) * (size / 2.0) - 0.5
     return pos
-
-
-def _read(maps: jax.Array, positions: jax.Array) -> jax.Array:
-    """Border-clamped bilinear read of ``maps [B, h, w, C]`` at ``positions [B, M, h, w, 2]``
-    -> ``[B, M, h, w, C]``."""
-    values, _ = geometry.bilinear_sample_batch(maps, positions, padding="border", xnp=jnp)
-    return values
 
 
 # ---------------------------------------------------------------------------------------------
@@ -245,8 +238,7 @@ def _pointwise_chain(x: jax.Array, head: str, train: bool) -> jax.Array:
 
     Called inside a compact method, so ``conv0``, ``conv1`` and ``head`` belong to the caller.
     """
-    x = Conv3dBnReLU(16, 1, 1, 0, name="conv0")(x, train)
-    x = Conv3dBnReLU(8, 1, 1, 0, name="conv1")(x, train)
+    x = pointwise_chain(x, (16, 8), ("conv0", "conv1"), train)
     return conv(1, 1, ndim=3, padding=0, name=head)(x)[..., 0]
 
 
@@ -269,7 +261,7 @@ class SimilarityNet(nn.Module):
     @nn.compact
     def __call__(self, cost: jax.Array, positions: jax.Array, weight: jax.Array, train: bool = False):
         score = _pointwise_chain(cost, "similarity", train)  # [B, D, h, w]
-        at_neighbours = _read(score.transpose(0, 2, 3, 1), positions)  # [B, M, h, w, D]
+        at_neighbours = samplers.read_at(score.transpose(0, 2, 3, 1), positions)  # [B, M, h, w, D]
         return jnp.sum(at_neighbours.transpose(0, 4, 1, 2, 3) * weight, axis=2)
 
 
@@ -285,7 +277,7 @@ class FeatureWeightNet(nn.Module):
     @nn.compact
     def __call__(self, ref_feature: jax.Array, positions: jax.Array, train: bool = False) -> jax.Array:
         ref_feature = jax.lax.stop_gradient(ref_feature)
-        at_neighbours = _read(ref_feature, positions)  # [B, M, h, w, C]
+        at_neighbours = samplers.read_at(ref_feature, positions)  # [B, M, h, w, C]
         corr = costs.groupwise_correlation(ref_feature[:, None], at_neighbours, self.groups)  # [B, M, h, w, G]
         return jax.nn.sigmoid(_pointwise_chain(corr, "similarity", train))
 
@@ -302,7 +294,7 @@ def depth_weight(
     hypotheses = jax.lax.stop_gradient(hypotheses)
     positions = jax.lax.stop_gradient(positions)
     t = geometry.depth_to_t(hypotheses, depth_min[:, None, None, None], depth_max[:, None, None, None], xnp=jnp)
-    t_nb = _read(t.transpose(0, 2, 3, 1), positions).transpose(0, 4, 1, 2, 3)  # [B, D, M, h, w]
+    t_nb = samplers.read_at(t.transpose(0, 2, 3, 1), positions).transpose(0, 4, 1, 2, 3)  # [B, D, M, h, w]
     diff = jnp.clip(jnp.abs(t_nb - t[:, :, None]) / interval_scale, 0.0, 4.0)
     return jax.lax.stop_gradient(jax.nn.sigmoid((2.0 - diff) * 2.0))
 
@@ -421,7 +413,7 @@ class PatchMatchStage(nn.Module):
                 hyp_init.append(hyp)
                 if self.has_propagation and not (self.stage == 1 and it == iterations):
                     mid = hyp[:, hyp.shape[1] // 2]
-                    propagated = _read(mid[..., None], propa_pos)[..., 0]  # [B, N, h, w]
+                    propagated = samplers.read_at(mid[..., None], propa_pos)[..., 0]  # [B, N, h, w]
                     hyp = samplers.sort_hypotheses(jnp.concatenate([hyp, propagated], axis=1))
             hyp_eval.append(hyp)
 
@@ -440,7 +432,7 @@ class PatchMatchStage(nn.Module):
 
             if self.stage == 1 and it == iterations:
                 num = hyp.shape[1]
-                index = jnp.sum(jnp.arange(num, dtype=prob.dtype)[None, :, None, None] * prob, axis=1)
+                index = samplers.expected_index(prob)
                 inv_first = 1.0 / hyp[:, 0]
                 inv_last = 1.0 / hyp[:, -1]
                 depth = 1.0 / (inv_first + index / (num - 1) * (inv_last - inv_first))
@@ -457,24 +449,22 @@ class PatchMatchStage(nn.Module):
     def _cost(self, ref_feature, src_features, K_ref, E_ref, K_src, E_src, hyp, view_weights, train):
         """View-weighted group-wise correlation ``[B, D, h, w, G]`` and the view weights used
         (computed here when ``view_weights`` is None), ``[B, h, w, S]``."""
-        groups = self._cfg("groups")
         hyp = jax.lax.stop_gradient(hyp)  # the official warp grid is built under no_grad
-        sim_sum = 0.0
-        weight_sum = 0.0
-        used = []
+        carry, used = (0.0, 0.0), []
+        # Unrolled, as in the official code, where DS-PMNet's matcher scans: a scan would sum the
+        # views' gradients in another order, and the parity with the recordings is for this form.
         for v in range(src_features.shape[1]):
-            warped, _ = geometry.warp_features(src_features[:, v], hyp, K_ref, E_ref, K_src[:, v], E_src[:, v],
-                                               xnp=jnp)  # [B, D, h, w, C]
-            similarity = costs.groupwise_correlation(ref_feature[:, None], warped, groups)  # [B, D, h, w, G]
-            if view_weights is None:
-                vw = self.evaluation.view_weight(similarity, train)  # [B, h, w]
-            else:
-                vw = view_weights[..., v]
+
+            def view_weight(similarity, v=v):  # [B, D, h, w, G] -> [B, h, w]
+                if view_weights is None:
+                    return self.evaluation.view_weight(similarity, train), None
+                return view_weights[..., v], None
+
+            carry, (vw, _) = costs.add_weighted_view(carry, ref_feature, src_features[:, v], hyp, K_ref, E_ref,
+                                                     K_src[:, v], E_src[:, v], self._cfg("groups"), view_weight)
             used.append(vw)
-            sim_sum = sim_sum + similarity * vw[:, None, :, :, None]
-            weight_sum = weight_sum + vw[:, None, :, :, None]
         # No epsilon, as in the paper code (HEAD adds 1e-5).
-        return sim_sum / weight_sum, jnp.stack(used, axis=-1)
+        return costs.weighted_view_mean(carry, 0.0), jnp.stack(used, axis=-1)
 
 
 class Refinement(nn.Module):
@@ -508,10 +498,13 @@ def photometric_confidence(prob: jax.Array) -> jax.Array:
     **truncated** to an integer and clamped to ``[0, D - 1]``.
     """
     num = prob.shape[1]
+    # Summed plane by plane, in ascending k. DS-PMNet's window (ds_pmnet.expected_index_confidence)
+    # is a masked reduction over D, which XLA sums in an order of its own: one function for both
+    # would change one model's confidence in the last bits (up to 2 ulp, measured).
     padded = jnp.pad(prob, ((0, 0), (1, 2), (0, 0), (0, 0)))
     window = ((padded[:, 0:num] + padded[:, 1:num + 1]) + padded[:, 2:num + 2]) + padded[:, 3:num + 3]
-    index = jnp.sum(jnp.arange(num, dtype=prob.dtype)[None, :, None, None] * prob, axis=1)
-    index = jnp.clip(index.astype(jnp.int32), 0, num - 1)  # astype truncates, like .long()
+    index = samplers.expected_index(prob).astype(jnp.int32)  # astype truncates, like .long()
+    index = jnp.clip(index, 0, num - 1)
     return jnp.take_along_axis(window, index[:, None], axis=1)[:, 0]
 
 

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 
 from ds_pmnet_jax import costs, geometry, samplers
-from ds_pmnet_jax.layers import Conv3d, Conv3dBnReLU, PointwiseConv3dBnReLU, conv
+from ds_pmnet_jax.layers import Conv3d, Conv3dBnReLU, conv, pointwise_chain
 
 LAYOUTS = ("auto", "groups_first", "groups_last")
 
@@ -41,17 +41,13 @@ def resolve_layout(layout: str, train: bool) -> str:
     return layout
 
 
-def _per_pixel(x: jax.Array, layout: str) -> jax.Array:
-    """A per-pixel map ``[B, H, W]`` shaped to broadcast against a cost volume in ``layout``."""
-    return x[:, None, None] if layout == "groups_first" else x[:, None, :, :, None]
-
-
 class UncertaintyBranch(nn.Module):
     """``S_i`` -> ``alpha [B, H, W, 2]`` (softmax), ``sigma2 [B, H, W]`` (z units).
 
-    1x1x1 Conv3d ``G -> c0 -> c1`` (BN, ReLU), max and mean over D, concatenated, then a 3x3
-    Conv2d to 3 channels: ``alpha = softmax(a1, a2)``, ``sigma2 = sigma1 + softplus(s)`` > sigma1.
-    ``S_i`` is ``[B, G, D, H, W]`` with ``layout="groups_first"`` (the 1x1x1 layers are then
+    1x1x1 Conv3d ``G -> c0 -> c1`` (BN, ReLU; ``layers.pointwise_chain``, as in PatchmatchNet's
+    weight nets), max and mean over D, concatenated, then a 3x3 Conv2d to 3 channels:
+    ``alpha = softmax(a1, a2)``, ``sigma2 = sigma1 + softplus(s)`` > sigma1. ``S_i`` is
+    ``[B, G, D, H, W]`` with ``layout="groups_first"`` (the 1x1x1 layers are then
     :class:`PointwiseConv3dBnReLU`, with the variables of ``Conv3dBnReLU``), else ``[B, D, H, W, G]``.
     """
 
@@ -61,17 +57,15 @@ class UncertaintyBranch(nn.Module):
 
     @nn.compact
     def __call__(self, cost: jax.Array, train: bool = False):
-        if self.layout == "groups_first":
-            x = PointwiseConv3dBnReLU(self.channels[0], name="embed0")(cost, train)
-            x = PointwiseConv3dBnReLU(self.channels[1], name="embed1")(x, train)
+        groups_first = self.layout == "groups_first"
+        x = pointwise_chain(cost, self.channels, ("embed0", "embed1"), train, channels_first=groups_first)
+        if groups_first:
             # Max and mean over D as elementwise chains over the D planes: one pass over the
             # volume, where two reductions over a non-minor axis read it twice.
             planes = [x[:, :, d] for d in range(x.shape[2])]
             pooled = [functools.reduce(jnp.maximum, planes), sum(planes) / len(planes)]
             embedding = jnp.moveaxis(jnp.concatenate(pooled, axis=1), 1, -1)
         else:
-            x = Conv3dBnReLU(self.channels[0], 1, 1, 0, name="embed0")(cost, train)
-            x = Conv3dBnReLU(self.channels[1], 1, 1, 0, name="embed1")(x, train)
             embedding = jnp.concatenate([jnp.max(x, axis=1), jnp.mean(x, axis=1)], axis=-1)
         out = conv(3, 3, name="head")(embedding)
         alpha = jax.nn.softmax(out[..., :2], axis=-1)
@@ -80,7 +74,8 @@ class UncertaintyBranch(nn.Module):
 
 
 class SourceViewStep(nn.Module):
-    """One source view's contribution, written as a scan body over the source views.
+    """One source view's contribution, written as a scan body over the source views: the shared
+    ``costs.add_weighted_view`` with the uncertainty branch and eq. 5 as the weight net.
 
     ``carry = (sum u S, sum u [B, H, W], sum u sigma2 [B, H, W])`` with ``u`` the visibility,
     ``sum u S`` in the cost ``layout`` (``[B, G, D, H, W]`` or ``[B, D, H, W, G]``); ``xs =
@@ -100,20 +95,18 @@ class SourceViewStep(nn.Module):
     @nn.compact
     def __call__(self, carry, xs, ref_features, depth, K_ref, E_ref):
         src_features, K_src, E_src = xs
-        warped, _ = geometry.warp_features(src_features, depth, K_ref, E_ref, K_src, E_src, min_z=self.min_z, xnp=jnp)
-        if self.layout == "groups_first":
-            # Stored once: otherwise XLA fuses the gather-based correlation into each channel sum
-            # of the uncertainty branch and recomputes it there, once per sum.
-            cost = jax.lax.optimization_barrier(costs.groupwise_correlation_cf(ref_features, warped, self.groups))
-        else:
-            cost = costs.groupwise_correlation(ref_features, warped, self.groups)
-        alpha, sigma2 = UncertaintyBranch(self.uncertainty_channels, self.sigma1, self.layout,
-                                          name="uncertainty")(cost, self.train)
-        sigma = jnp.stack([jnp.full_like(sigma2, self.sigma1), sigma2], axis=-1)
-        vis = samplers.visibility(alpha, sigma, self.visibility_radius, squared=self.squared)
+
+        def visibility(cost):  # the weight net: the uncertainty branch and eq. 5
+            alpha, sigma2 = UncertaintyBranch(self.uncertainty_channels, self.sigma1, self.layout,
+                                              name="uncertainty")(cost, self.train)
+            sigma = jnp.stack([jnp.full_like(sigma2, self.sigma1), sigma2], axis=-1)
+            return samplers.visibility(alpha, sigma, self.visibility_radius, squared=self.squared), (alpha, sigma2)
+
         sum_cost, sum_vis, sum_sigma = carry
-        carry = (sum_cost + _per_pixel(vis, self.layout) * cost, sum_vis + vis, sum_sigma + vis * sigma2)
-        return carry, (alpha, sigma2, vis)
+        (sum_cost, sum_vis), (vis, (alpha, sigma2)) = costs.add_weighted_view(
+            (sum_cost, sum_vis), ref_features, src_features, depth, K_ref, E_ref, K_src, E_src, self.groups,
+            visibility, layout=self.layout, min_z=self.min_z)
+        return (sum_cost, sum_vis, sum_sigma + vis * sigma2), (alpha, sigma2, vis)
 
 
 class Regulariser(nn.Module):
@@ -195,7 +188,7 @@ class ProbabilisticMatcher(nn.Module):
         xs = (jnp.swapaxes(src_features, 0, 1), jnp.swapaxes(K[:, 1:], 0, 1), jnp.swapaxes(E[:, 1:], 0, 1))
         (sum_cost, sum_vis, sum_sigma), (alpha, sigma2, vis) = step(carry, xs, ref_features, depth, K[:, 0],
                                                                      E[:, 0])
-        cost = sum_cost / (_per_pixel(sum_vis, layout) + self.denominator_eps)
+        cost = costs.weighted_view_mean((sum_cost, sum_vis), self.denominator_eps, layout)
         cost = jnp.moveaxis(cost, 1, -1) if groups_first else cost  # the regulariser's convs are channels last
         e_sigma2 = sum_sigma / (sum_vis + self.denominator_eps)
         blocks = (1, 1, 1) if train else tuple(self.regulariser_depth_blocks)

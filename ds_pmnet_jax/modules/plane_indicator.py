@@ -35,24 +35,12 @@ def fixed_flow(pattern: np.ndarray, batch: int, height: int, width: int, level: 
     return jnp.broadcast_to(flow, (batch, pattern.shape[0], height, width, 2))
 
 
-def _to_channels(flow: jax.Array) -> jax.Array:
-    """``[B, M, H, W, 2] -> [B, H, W, 2M]`` (neighbour-major channels)."""
-    b, m, h, w, _ = flow.shape
-    return flow.transpose(0, 2, 3, 1, 4).reshape(b, h, w, 2 * m)
-
-
-def _from_channels(x: jax.Array) -> jax.Array:
-    """``[B, H, W, 2M] -> [B, M, H, W, 2]``."""
-    b, h, w, c = x.shape
-    return x.reshape(b, h, w, c // 2, 2).transpose(0, 3, 1, 2, 4)
-
-
 def upsample_flow(flow: jax.Array, factor: int, method: str = "bilinear") -> jax.Array:
     """Upsample a ``[B, M, H, W, 2]`` field spatially by ``factor`` (values unchanged: the caller
     rescales offsets to the new pixel size)."""
-    x = _to_channels(flow)
+    x = samplers.flow_to_channels(flow)
     x = samplers.upsample_bilinear(x, factor) if method == "bilinear" else samplers.upsample_nearest(x, factor)
-    return _from_channels(x)
+    return samplers.flow_from_channels(x)
 
 
 class PlaneFlowDecoder(nn.Module):
@@ -135,14 +123,14 @@ class PlaneIndicator(nn.Module):
         b, h, w, _ = phi1.shape
         base = fixed_flow(pattern, b, h, w, 1)
         corr = costs.intra_view_correlation(phi1, self.corr_radius)
-        hidden = trunk(jnp.concatenate([corr, _to_channels(base)], axis=-1), train, 1)
+        hidden = trunk(jnp.concatenate([corr, samplers.flow_to_channels(base)], axis=-1), train, 1)
         pred = conv(2 * self.num_neighbors, 3, kernel_init=zeros, name="predictor_coarse")(hidden)
-        flows = [base + _from_channels(pred)]
+        flows = [base + samplers.flow_from_channels(pred)]
         residual_head = conv(2, 3, kernel_init=zeros, name="predictor_residual")
         for level, phi in ((2, ref_features[1]), (3, ref_features[2])):
             gamma = 2 ** (level - 1)
             guide = gamma * upsample_flow(flows[0], gamma, self.flow_upsample)  # [B, M, H, W, 2]
             corr = costs.intra_view_correlation(phi, self.corr_radius)
-            hidden = trunk(jnp.concatenate([corr, _to_channels(guide)], axis=-1), train, level)
+            hidden = trunk(jnp.concatenate([corr, samplers.flow_to_channels(guide)], axis=-1), train, level)
             flows.append(samplers.decode_plane_flow(guide, residual_head(hidden)))
         return tuple(flows)

@@ -7,7 +7,7 @@ consistent sources, photometric confidence > 0.8, no object mask. Depth metrics 
 ``depth_gt/`` exists) at 2, 4 and 8 mm.
 
     python -m ds_pmnet_jax.convert ../shared/reference/patchmatchnet/model_000007.ckpt ckpt/pmnet_paper
-    python evaluate.py --config configs/patchmatchnet_dtu.py --checkpoint ckpt/pmnet_paper \\
+    python evaluate.py --config configs/patchmatchnet_dtu_eval.py --checkpoint ckpt/pmnet_paper \\
         --scene ../shared/data/dtu_scan24 --out outputs/dtu_scan24
 """
 

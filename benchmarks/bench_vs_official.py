@@ -1,0 +1,324 @@
+"""The official PatchmatchNet (PyTorch) against our two JAX models, measured here and now.
+
+    python benchmarks/bench_vs_official.py --official-python /path/to/venv-with-torch/bin/python
+    python benchmarks/bench_vs_official.py --official ~/PatchmatchNet --sizes 800x600 --runs 5 --json out.json
+
+Three models, each in its own process, one after the other, on the same real inputs: the
+official PatchmatchNet (paper version, commit c6d2dce, paper weights ``model_000007.ckpt``, the
+eval.sh DTU settings), our PatchmatchNet port (the same paper weights, from
+``../shared/reference/patchmatchnet/model_000007_weights.npz``) and our DS-PMNet (the shipped
+``pretrained:ds_pmnet`` weights; its speed does not depend on them).
+
+Inputs: DTU scan24 (``../shared/data/dtu_scan24``), reference view 0 with sources 1, 10, 9, 12,
+batch 1, as our :class:`SceneReader` reads them: the 800x600 JPEGs as they are, resized with
+``cv2.INTER_LINEAR`` for other sizes (1600x1200 is a 2x upsample; content does not change the
+work). The arrays are written once to a temporary ``.npz`` and every process reads the same file;
+the official one builds its ``imgs`` / ``proj_matrices`` dicts from it the way its
+``datasets/dtu_yao_eval.py`` does (stage s: ``K[:2] / 2**s``, images resized with INTER_LINEAR).
+
+The official protocol of ``../shared/reference/patchmatchnet/README.md``: ``torch.set_num_threads(2)``,
+``model.eval()``, ``torch.no_grad()``, and the runtime shims that old CUDA-era code needs on a
+CPU (applied here, before its import; none of its files is edited). ``--threads`` (default 2) also
+pins every process to that many CPUs, so JAX gets the cores torch gets. The official code is not
+part of this repository: ``--official`` is the path of a checkout of it
+(``git clone https://github.com/FangjinhuaWang/PatchmatchNet && git checkout c6d2dce``, MIT), by
+default the copy in ``../shared/reference/patchmatchnet/official_code_c6d2dce`` where it exists.
+``--official-python`` is the interpreter with torch for that process (``pip install
+'.[bench]'``, or any environment with torch, numpy and opencv).
+
+Reported per model and size, with the ratio ours / official: the median forward of ``--runs``
+timed forwards after one warm-up; the first call (model construction and weight loading, for
+ours the trace and the XLA compile with the persistent compilation cache off, and the first
+forward); the peak RSS of the process (``ru_maxrss``). A measurement during which other
+processes used the CPU (the process's CPU time below ``--min-cpu-share`` of the machine's busy
+time, as ``bench_train_step.py`` checks) is repeated up to ``--attempts`` times; the discarded
+runs are counted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+import bench_patchmatchnet  # stdlib-only at import, like bench_train_step: both work under any interpreter
+import bench_train_step
+
+ROOT = bench_patchmatchnet.REPO_ROOT
+REFERENCE = bench_patchmatchnet.SHARED / "reference" / "patchmatchnet"
+DEFAULT_OFFICIAL = REFERENCE / "official_code_c6d2dce"
+MODELS = ("official", "patchmatchnet", "ds_pmnet")
+LABELS = {"official": "official PatchmatchNet (torch)", "patchmatchnet": "our PatchmatchNet port (JAX)",
+          "ds_pmnet": "our DS-PMNet (JAX)"}
+# eval.sh's DTU settings, listed stage 1, 2, 3 as the official code takes them.
+EVAL_SH_DTU = {"patchmatch_interval_scale": [0.005, 0.0125, 0.025], "propagation_range": [6, 4, 2],
+               "patchmatch_iteration": [1, 2, 2], "patchmatch_num_sample": [8, 8, 16],
+               "propagate_neighbors": [0, 8, 16], "evaluate_neighbors": [9, 9, 9]}
+
+
+# ---------------------------------------------------------------------------------------------
+# Child processes: one model, one size, printing one JSON line
+# ---------------------------------------------------------------------------------------------
+
+
+def _pin(threads: int) -> None:
+    """Run this process on ``threads`` CPUs (before any library starts its thread pools)."""
+    cpus = sorted(os.sched_getaffinity(0))
+    if threads and len(cpus) > threads:
+        os.sched_setaffinity(0, cpus[:threads])
+
+
+def _timed(forward, runs: int) -> dict:
+    """``runs`` timed calls of ``forward()`` (which returns once the result is ready)."""
+    wall, cpu = [], []
+    for _ in range(runs):
+        t0, c0 = time.perf_counter(), time.process_time()
+        forward()
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return {"runs_s": wall, "median_s": statistics.median(wall), "process_cpu_s": cpu,
+            "median_process_cpu_s": statistics.median(cpu), "peak_rss_MiB": bench_patchmatchnet._rss_mib()}
+
+
+def _official_shims(torch, np) -> None:
+    """The runtime shims of the reference README, for code written for torch 1.4 on CUDA."""
+    import importlib.util
+    import types
+
+    get_device = torch.Tensor.get_device  # -1 on CPU, which torch.rand(device=...) refuses
+    torch.Tensor.get_device = lambda self: "cpu" if self.device.type == "cpu" else get_device(self)
+    if importlib.util.find_spec("torchvision") is None:  # imported by utils.py (tensorboard helpers) only
+        stub = types.ModuleType("torchvision")
+        stub.utils = types.ModuleType("torchvision.utils")
+        sys.modules.update({"torchvision": stub, "torchvision.utils": stub.utils})
+    if not hasattr(np, "bool"):  # eval.save_mask; numpy 1.24 to 1.26 have no np.bool
+        np.bool = bool
+
+
+def _official_inputs(torch, np, inputs) -> tuple:
+    """``(imgs, proj_matrices, depth_min, depth_max)`` as ``datasets/dtu_yao_eval.py`` and the
+    DataLoader give them for batch 1."""
+    import cv2
+
+    images, K, E = inputs["images"], inputs["K"], inputs["E"]
+    imgs, proj = {}, {}
+    for s in range(4):
+        h, w = images.shape[1] // 2**s, images.shape[2] // 2**s
+        views = images if s == 0 else np.stack([cv2.resize(v, (w, h), interpolation=cv2.INTER_LINEAR) for v in images])
+        imgs[f"stage_{s}"] = torch.from_numpy(np.ascontiguousarray(views.transpose(0, 3, 1, 2))[None])
+        K_s = K.copy()
+        K_s[:, :2] *= np.float32(0.5**s)
+        P = E.copy()
+        P[:, :3, :4] = np.matmul(K_s, E[:, :3, :4])
+        proj[f"stage_{s}"] = torch.from_numpy(P[None])
+    dmin, dmax = (torch.tensor([float(x)], dtype=torch.float64) for x in inputs["depth_range"])
+    return imgs, proj, dmin, dmax
+
+
+def official_child(ns) -> dict:
+    t0 = time.perf_counter()
+    import numpy as np
+
+    try:
+        import torch
+    except ImportError:
+        raise SystemExit(f"{sys.executable} has no torch: pass --official-python, an interpreter with torch "
+                         "(pip install '.[bench]')") from None
+    _official_shims(torch, np)
+    sys.path.insert(0, str(pathlib.Path(ns.official).resolve()))
+    from models.net import PatchmatchNet  # the official checkout's models/ package
+
+    import_s = time.perf_counter() - t0
+    torch.set_num_threads(ns.threads or torch.get_num_threads())
+    torch.manual_seed(0)
+    with np.load(ns.inputs) as f:
+        args = _official_inputs(torch, np, {k: f[k] for k in f.files})
+    with torch.no_grad():
+        t0 = time.perf_counter()
+        model = PatchmatchNet(**EVAL_SH_DTU)
+        state = torch.load(ns.official_ckpt, map_location="cpu", weights_only=False)["model"]
+        model.load_state_dict({k.removeprefix("module."): v for k, v in state.items()})  # nn.DataParallel's prefix
+        model.eval()
+        t1 = time.perf_counter()
+        model(*args)
+        t2 = time.perf_counter()
+        model(*args)  # the warm-up forward
+        out = _timed(lambda: model(*args), ns.runs)
+    return {**out, "import_s": import_s, "init_s": t1 - t0, "compile_s": 0.0, "first_forward_s": t2 - t1,
+            "first_call_s": t2 - t0, "threads": torch.get_num_threads(), "version": f"torch {torch.__version__}"}
+
+
+def ours_child(ns) -> dict:
+    t0 = time.perf_counter()
+    sys.path.insert(0, str(ROOT))
+    import jax
+    import numpy as np
+
+    from ds_pmnet_jax import checkpoints, inference
+    from ds_pmnet_jax.models.patchmatchnet import PatchmatchNetConfig, params_from_state_dict
+
+    import_s = time.perf_counter() - t0
+    jax.config.update("jax_enable_compilation_cache", False)  # the first call compiles, as on a fresh machine
+    with np.load(ns.inputs) as f:
+        args = [jax.device_put(f[k][None]) for k in ("images", "K", "E", "depth_range")] + [jax.random.key(0)]
+    t0 = time.perf_counter()
+    if ns.child == "patchmatchnet":
+        with np.load(REFERENCE / "model_000007_weights.npz") as f:
+            variables, model_config = params_from_state_dict({k: f[k] for k in f.files}), PatchmatchNetConfig()
+    else:
+        variables, model_config = checkpoints.load_variables(checkpoints.resolve("pretrained:ds_pmnet"))
+    variables = jax.device_put(variables)
+    t1 = time.perf_counter()
+    compiled = jax.jit(inference.make_predict_fn(model_config).fn).lower(variables, *args).compile()
+    t2 = time.perf_counter()
+    jax.block_until_ready(compiled(variables, *args))
+    t3 = time.perf_counter()
+    jax.block_until_ready(compiled(variables, *args))  # the warm-up forward
+    out = _timed(lambda: jax.block_until_ready(compiled(variables, *args)), ns.runs)
+    return {**out, "import_s": import_s, "init_s": t1 - t0, "compile_s": t2 - t1, "first_forward_s": t3 - t2,
+            "first_call_s": t3 - t0, "threads": len(os.sched_getaffinity(0)), "version": f"JAX {jax.__version__}",
+            "devices": str(jax.devices())}
+
+
+# ---------------------------------------------------------------------------------------------
+# The parent: inputs, the measurements one after the other, the table
+# ---------------------------------------------------------------------------------------------
+
+
+def write_inputs(width: int, height: int, path: pathlib.Path) -> None:
+    """DTU scan24 view 0 and its official sources at ``width`` x ``height``, as our reader gives
+    them (float32 RGB in [0, 1], K for that size, E, depth range), into ``path`` (.npz)."""
+    import numpy as np
+
+    from ds_pmnet_jax.data.layouts import SceneReader
+
+    views = bench_patchmatchnet.VIEWS
+    stored = (width, height) == (800, 600)  # the JPEGs' own size: no resize at all
+    reader = SceneReader(bench_patchmatchnet.SHARED / "data" / "dtu_scan24", num_views=len(views),
+                         height=None if stored else height, width=None if stored else width)
+    reader.sources[views[0]] = list(views[1:])
+    sample = reader.load(views[0])
+    if sample["images"].shape != (len(views), height, width, 3):
+        raise ValueError(f"{width}x{height}: the reader gave {sample['images'].shape}")
+    np.savez(path, **{k: sample[k] for k in ("images", "K", "E", "depth_range", "view_ids")})
+
+
+def measure(cmd: list[str], ns, env: dict) -> dict:
+    """Run ``cmd`` (a child) until a run has at least ``--min-cpu-share`` of the machine's busy
+    CPU time, ``--attempts`` times at most; its figures with ``cpu_share`` and ``discarded``."""
+    ticks = os.sysconf("SC_CLK_TCK")
+    for attempt in range(1, ns.attempts + 1):
+        jiffies, usage = bench_train_step._busy_jiffies(), os.times()
+        proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT)
+        machine_s = (bench_train_step._busy_jiffies() - jiffies) / ticks
+        own_s = sum(getattr(os.times(), k) - getattr(usage, k) for k in ("children_user", "children_system"))
+        if proc.returncode:
+            raise RuntimeError(f"{' '.join(cmd)} failed:\n{proc.stderr[-4000:]}")
+        result = json.loads(proc.stdout.strip().splitlines()[-1])
+        result.update(cpu_share=own_s / max(machine_s, 1e-9), discarded=attempt - 1, noisy=False)
+        if result["cpu_share"] >= ns.min_cpu_share:
+            break
+        print(f"  discarded: other processes used the CPU (this one had {result['cpu_share']:.0%} of the "
+              f"machine's busy time; attempt {attempt} of {ns.attempts})", file=sys.stderr, flush=True)
+        result["noisy"] = True  # kept, and marked, when every attempt was noisy
+    return result
+
+
+def table(results: list[dict], ns, cpu: str) -> str:
+    official = {r["size"]: r for r in results if r["model"] == "official"}
+
+    def cell(r, key, fmt):
+        ref = official.get(r["size"], {}).get(key)
+        ratio = f"{r[key] / ref:.2f}" if ref and r["model"] != "official" else ""
+        return f"{r[key]:{fmt}} | {ratio}"
+
+    versions = {r["model"]: r["version"] for r in results}
+    lines = [f"DTU scan24, view 0 (sources 1, 10, 9, 12), batch 1; CPU: {cpu}",
+             f"{ns.threads or 'default'} threads; {versions.get('official', '')} ({ns.official}, c6d2dce, "
+             f"model_000007.ckpt, eval.sh DTU settings), ours {versions.get('ds_pmnet', versions.get('patchmatchnet'))}"
+             f"; forward: median of {ns.runs} after one warm-up",
+             "",
+             "| input | model | forward median (s) | ours / official | first call (s) | ours / official "
+             "| peak RSS (MiB) | ours / official | CPU share | discarded |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        noisy = " (noisy)" if r["noisy"] else ""
+        lines.append(f"| {r['size']} | {LABELS[r['model']]} | {cell(r, 'median_s', '.3f')}{noisy} | "
+                     f"{cell(r, 'first_call_s', '.2f')} | {cell(r, 'peak_rss_MiB', '.0f')} | "
+                     f"{r['cpu_share']:.0%} | {r['discarded']} |")
+    discarded = sum(r["discarded"] for r in results)
+    lines += ["", "first call: model construction and weight loading, compile (ours: trace + XLA compile, no "
+              "persistent cache; torch has none) and the first forward. peak RSS: the process's ru_maxrss. "
+              "CPU share: the process's CPU time over the machine's busy time.",
+              f"{discarded} noisy run(s) discarded (min CPU share {ns.min_cpu_share:g}, {ns.attempts} attempts)."]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--sizes", default="800x600,1600x1200", help="WIDTHxHEIGHT list (multiples of 8)")
+    p.add_argument("--runs", type=int, default=5, help="timed forwards after one warm-up (median)")
+    p.add_argument("--official", default=str(DEFAULT_OFFICIAL) if DEFAULT_OFFICIAL.is_dir() else None,
+                   help="a checkout of github.com/FangjinhuaWang/PatchmatchNet at c6d2dce "
+                   "(default: the copy in ../shared/reference/patchmatchnet where there is one)")
+    p.add_argument("--official-ckpt", default=None, help="the paper weights (default: checkpoints/model_000007.ckpt "
+                   "of the checkout, else ../shared/reference/patchmatchnet/model_000007.ckpt)")
+    p.add_argument("--official-python", default=sys.executable, help="the interpreter, with torch, for the "
+                   "official model's process (default: this one)")
+    p.add_argument("--models", default=",".join(MODELS), help="which of " + ", ".join(MODELS))
+    p.add_argument("--threads", type=int, default=2, help="torch threads and CPUs per process (0: the defaults)")
+    p.add_argument("--attempts", type=int, default=3, help="tries per measurement when runs are noisy")
+    p.add_argument("--min-cpu-share", type=float, default=0.9, help="repeat a run whose process had less than "
+                   "this share of the machine's busy CPU time (0 accepts every run)")
+    p.add_argument("--json", default=None, help="also write the figures here")
+    p.add_argument("--child", choices=MODELS, help=argparse.SUPPRESS)
+    p.add_argument("--inputs", help=argparse.SUPPRESS)
+    ns = p.parse_args(argv)
+    if ns.child:
+        _pin(ns.threads)
+        print(json.dumps(official_child(ns) if ns.child == "official" else ours_child(ns)))
+        return 0
+
+    models = [m for m in MODELS if m in ns.models.split(",")]
+    if "official" in models:
+        if not ns.official or not (pathlib.Path(ns.official) / "models" / "net.py").is_file():
+            p.error(f"--official {ns.official}: not a PatchmatchNet checkout (git clone "
+                    "https://github.com/FangjinhuaWang/PatchmatchNet; git checkout c6d2dce)")
+        if ns.official_ckpt is None:
+            own = pathlib.Path(ns.official) / "checkpoints" / "model_000007.ckpt"
+            ns.official_ckpt = str(own if own.is_file() else REFERENCE / "model_000007.ckpt")
+    sys.path.insert(0, str(ROOT))
+    from ds_pmnet_jax import runtime  # here: a child for the official model may run without JAX
+
+    cpu = runtime.cpu_description()
+    env = dict(os.environ, JAX_PLATFORMS="cpu")  # a CPU comparison, also on a machine with a GPU
+    results = []
+    with tempfile.TemporaryDirectory(prefix="bench_vs_official_") as tmp:
+        for size in ns.sizes.split(","):
+            width, height = (int(x) for x in size.split("x"))
+            inputs = pathlib.Path(tmp) / f"inputs_{size}.npz"
+            write_inputs(width, height, inputs)
+            for model in models:
+                print(f"{size}: {LABELS[model]}...", file=sys.stderr, flush=True)
+                python = ns.official_python if model == "official" else sys.executable
+                cmd = [python, __file__, "--child", model, "--inputs", str(inputs), "--runs", str(ns.runs),
+                       "--threads", str(ns.threads)]
+                cmd += ["--official", ns.official, "--official-ckpt", ns.official_ckpt] if model == "official" else []
+                r = measure(cmd, ns, env)
+                r.update(model=model, size=size)
+                results.append(r)
+    text = table(results, ns, cpu)
+    print(text)
+    if ns.json:
+        pathlib.Path(ns.json).write_text(json.dumps({"cpu": cpu, "table": text, "results": results}, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
