@@ -52,6 +52,8 @@ def child(height: int, width: int, views: int, runs: int, cache_dir: str | None,
     t0 = time.perf_counter()
     compiled = fwd.lower(variables, images, Ks, Es, dr, jax.random.key(2)).compile()
     compile_s = time.perf_counter() - t0
+    mem = compiled.memory_analysis()  # XLA's buffer assignment: what the computation itself holds
+    xla_mib = {k: getattr(mem, f"{k}_size_in_bytes", 0) / 2**20 for k in ("temp", "argument", "output")}
     times = []
     for r in range(runs + 1):  # one warm-up
         t0 = time.perf_counter()
@@ -59,7 +61,8 @@ def child(height: int, width: int, views: int, runs: int, cache_dir: str | None,
         times.append(time.perf_counter() - t0)
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     return {"model": model_name, "size": f"{width}x{height}", "views": views, "params": int(params), "init_s": init_s,
-            "compile_s": compile_s, "forward_s": float(np.median(times[1:])), "runs_s": times[1:], "peak_rss_mib": rss}
+            "compile_s": compile_s, "forward_s": float(np.median(times[1:])), "runs_s": times[1:], "peak_rss_mib": rss,
+            **{f"xla_{k}_mib": v for k, v in xla_mib.items()}}
 
 
 def main(argv=None) -> int:

@@ -17,8 +17,10 @@ Table 3 ablation (``configs/ablation_*.py``, four rows times three seeds) train 
 in one sitting.
 
 Recipe: the official PatchmatchNet feature trunk as the warm start (``train.init_from``, as for
-the real frames), Adam at 1e-3 for every parameter (the matcher included: the paper's 1e-5
-matcher rate assumes ~100k steps), batch 2, 200 steps (less than one epoch of the 1000
+the real frames), Adam at 1e-3 (the matcher included: the paper's 1e-5 matcher rate assumes
+~100k steps) except the Plane Indicator at 1e-4 (``optim.plane_indicator_learning_rate``: at
+1e-3 its flows moved away from the ring faster than they learned, and plane flow fell behind
+the fixed ring; the README's ablation has both), batch 2, 200 steps (less than one epoch of the 1000
 training samples, so no decay). The loss measures L_depth in depth-range units
 (``loss.depth_units=range``), so its balance with the NLL does not depend on the scene unit.
 
@@ -51,7 +53,8 @@ def get_config() -> ExperimentConfig:
                                       num_views=5, fov_x_deg=30.0, camera_distance=4.0, view_spacing_deg=10.0,
                                       exposure_jitter=0.25),
         ),
-        optim=OptimConfig(batch_size=2, learning_rate=1e-3, matcher_learning_rate=1e-3, epochs=1, decay_epochs=()),
+        optim=OptimConfig(batch_size=2, learning_rate=1e-3, matcher_learning_rate=1e-3,
+                          plane_indicator_learning_rate=1e-4, epochs=1, decay_epochs=()),
         loss=LossConfig(depth_units="range"),
         checkpoint=CheckpointConfig(every_steps=50, keep=2, keep_best=True, best_metric="val/mae"),
         val=ValConfig(every_steps=100, picture_every_steps=100, rel_thresholds=(0.01, 0.02, 0.05)),

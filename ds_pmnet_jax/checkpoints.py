@@ -86,20 +86,38 @@ def resolve(spec) -> pathlib.Path:
 
         cache = pathlib.Path(os.environ.get("XDG_CACHE_HOME", pathlib.Path.home() / ".cache")) / "ds_pmnet_jax"
         out = cache / "patchmatchnet"
-        if not (out / MODEL_CONFIG).is_file():
+        if not (out / EVAL_CONFIG).is_file():  # written last: its presence means a whole export
             source = pathlib.Path(os.environ.get("DS_PMNET_PATCHMATCHNET_CKPT", _OFFICIAL_PATCHMATCHNET))
             if not source.is_file():
                 raise ValueError(f"pretrained:patchmatchnet: {source} not found; set DS_PMNET_PATCHMATCHNET_CKPT "
                                  "to the "
                                  "official model_000007.ckpt (github.com/FangjinhuaWang/PatchmatchNet, MIT)")
+            import shutil
+            import tempfile
+
             from ds_pmnet_jax import convert
             from ds_pmnet_jax.evaluate import EvalConfig
 
             print(f"pretrained:patchmatchnet: converting {source} into {out} (once)", flush=True)
-            result = convert.convert(source, out, overwrite=True)
-            # The official evaluation setting (eval.sh): 5 views, native size, the DTU fusion.
-            config_lib.save_json(EvalConfig(model=config_lib.load_json(out / MODEL_CONFIG), num_views=5,
-                                            fusion="dtu"), result["out"] / EVAL_CONFIG)
+            # Converted beside the target and renamed into place when complete: two processes
+            # that convert at once (test workers, two evaluations) never see half an export,
+            # and the one that renames second keeps the first one's.
+            cache.mkdir(parents=True, exist_ok=True)
+            staging = pathlib.Path(tempfile.mkdtemp(prefix=".patchmatchnet-", dir=cache))
+            try:
+                result = convert.convert(source, staging / "export", overwrite=True)
+                # The official evaluation setting (eval.sh): 5 views, native size, the DTU fusion.
+                config_lib.save_json(EvalConfig(model=config_lib.load_json(result["out"] / MODEL_CONFIG),
+                                                num_views=5, fusion="dtu"), result["out"] / EVAL_CONFIG)
+                if out.exists() and not (out / EVAL_CONFIG).is_file():
+                    shutil.rmtree(out)  # a conversion cut short by an earlier version
+                try:
+                    os.rename(result["out"], out)
+                except OSError:
+                    if not (out / EVAL_CONFIG).is_file():
+                        raise
+            finally:
+                shutil.rmtree(staging, ignore_errors=True)
         return out
     folder = PRETRAINED_DIR / name
     if not (folder / MODEL_CONFIG).is_file():

@@ -160,6 +160,9 @@ class OptimConfig:
       learning_rate: initial rate of every parameter outside the matcher.
       matcher_learning_rate: initial rate of the probabilistic matcher (the parameter subtrees
         whose top-level name starts with ``matcher_prefix``: ``matcher1`` .. ``matcher4``).
+      plane_indicator_learning_rate: initial rate of the Plane Indicator (the top-level
+        ``plane_indicator`` subtree); 0 gives it ``learning_rate`` without a partition of its own,
+        so the optimiser state is laid out as without this field.
       epochs: the schedule's length in epochs (and the run's, unless ``train.num_steps`` is set).
       decay_epochs, decay_factor: both rates are multiplied by ``decay_factor`` at the start of
         each listed epoch (0-based: 5 means after five full epochs).
@@ -172,6 +175,7 @@ class OptimConfig:
     learning_rate: float = 1e-3
     matcher_learning_rate: float = 1e-5
     matcher_prefix: str = "matcher"
+    plane_indicator_learning_rate: float = 0.0
     epochs: int = 16
     decay_epochs: tuple = (5, 9, 13)
     decay_factor: float = 0.2
@@ -190,6 +194,9 @@ class OptimConfig:
             raise ValueError(f"OptimConfig.epochs must be >= 1, got {self.epochs}")
         if list(self.decay_epochs) != sorted(set(self.decay_epochs)):
             raise ValueError(f"OptimConfig.decay_epochs must be increasing, got {self.decay_epochs}")
+        if self.plane_indicator_learning_rate < 0:
+            raise ValueError("OptimConfig.plane_indicator_learning_rate must be >= 0 (0: learning_rate), got "
+                             f"{self.plane_indicator_learning_rate}")
         if self.clip_global_norm < 0:
             raise ValueError(f"OptimConfig.clip_global_norm must be >= 0, got {self.clip_global_norm}")
 

@@ -182,14 +182,15 @@ def piecewise_schedule(init_value: float, steps_per_epoch: int, decay_epochs, fa
     return optax.piecewise_constant_schedule(float(init_value), boundaries)
 
 
-def param_labels(params, prefix: str = "matcher"):
-    """``"matcher"`` for every leaf under a top-level subtree whose name starts with ``prefix``,
-    ``"default"`` elsewhere (the ``multi_transform`` partition)."""
+def param_labels(params, prefix: str = "matcher", own: tuple[str, ...] = ()):
+    """The ``multi_transform`` partition: ``"matcher"`` for every leaf under a top-level subtree
+    whose name starts with ``prefix``, the subtree's own name for the top-level names in ``own``
+    (e.g. ``"plane_indicator"``), ``"default"`` elsewhere."""
 
     def label(path, _):
         head = path[0]
-        name = getattr(head, "key", getattr(head, "name", str(head)))
-        return "matcher" if str(name).startswith(prefix) else "default"
+        name = str(getattr(head, "key", getattr(head, "name", head)))
+        return name if name in own else "matcher" if name.startswith(prefix) else "default"
 
     return jax.tree_util.tree_map_with_path(label, params)
 
@@ -206,10 +207,12 @@ def make_optimizer(optim, steps_per_epoch: int) -> optax.GradientTransformation:
         schedule = piecewise_schedule(lr, steps_per_epoch, optim.decay_epochs, optim.decay_factor)
         return optax.adam(schedule, b1=optim.b1, b2=optim.b2, eps=optim.adam_eps)
 
-    tx = optax.multi_transform(
-        {"default": adam(optim.learning_rate), "matcher": adam(optim.matcher_learning_rate)},
-        lambda params: param_labels(params, optim.matcher_prefix),
-    )
+    rates = {"default": optim.learning_rate, "matcher": optim.matcher_learning_rate}
+    if optim.plane_indicator_learning_rate > 0:
+        rates["plane_indicator"] = optim.plane_indicator_learning_rate
+    own = tuple(k for k in rates if k not in ("default", "matcher"))
+    tx = optax.multi_transform({label: adam(lr) for label, lr in rates.items()},
+                               lambda params: param_labels(params, optim.matcher_prefix, own))
     if optim.clip_global_norm > 0:
         tx = optax.chain(optax.clip_by_global_norm(optim.clip_global_norm), tx)
     return tx

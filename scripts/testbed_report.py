@@ -74,22 +74,25 @@ def prior_metrics(data_root) -> dict[str, dict]:
     return out
 
 
-def data_root(workdir) -> pathlib.Path:
+def read_config(workdir) -> dict:
+    """A workdir's resolved config (``config.json``, as train.py writes it)."""
+    return json.loads((pathlib.Path(workdir) / "config.json").read_text())
+
+
+def data_root(workdir, config: dict) -> pathlib.Path:
     """The generated data a workdir trained on: its config's ``data.root``, else ``WORKDIR/data``."""
-    workdir = pathlib.Path(workdir)
-    root = json.loads((workdir / "config.json").read_text()).get("data", {}).get("root") or ""
-    return pathlib.Path(root) if root else workdir / "data"
+    root = config.get("data", {}).get("root") or ""
+    return pathlib.Path(root) if root else pathlib.Path(workdir) / "data"
 
 
-def common_data_root(workdirs) -> pathlib.Path:
-    """The one data root of ``workdirs``; ``ValueError`` naming the runs when they differ, or when
-    one run's data was generated with other settings (its ``data.synthetic``)."""
+def common_data_root(configs: dict) -> pathlib.Path:
+    """The one data root of the runs (``{workdir: config}``); ``ValueError`` naming the runs when
+    they differ, or when one run's data was generated with other settings (its ``data.synthetic``)."""
     roots, settings = {}, {}
-    for w in workdirs:
-        cfg = json.loads((pathlib.Path(w) / "config.json").read_text())
-        roots.setdefault(str(data_root(w).resolve()), []).append(pathlib.Path(w).name)
-        settings.setdefault(json.dumps(cfg.get("data", {}).get("synthetic"), sort_keys=True), []).append(
-            pathlib.Path(w).name)
+    for w, cfg in configs.items():
+        name = pathlib.Path(w).name
+        roots.setdefault(str(data_root(w, cfg).resolve()), []).append(name)
+        settings.setdefault(json.dumps(cfg.get("data", {}).get("synthetic"), sort_keys=True), []).append(name)
     if len(roots) > 1 or len(settings) > 1:
         groups = roots if len(roots) > 1 else settings
         raise ValueError("the runs did not train on the same data: " + "; ".join(
@@ -98,10 +101,11 @@ def common_data_root(workdirs) -> pathlib.Path:
     return pathlib.Path(next(iter(roots)))
 
 
-def run_records(workdir, at_step: int | None = None) -> dict:
+def run_records(workdir, at_step: int | None = None, config: dict | None = None) -> dict:
     """A run's table row: its settings, steps, minutes, and the validations at step 0, last (the
     one at ``at_step`` when given: a budget shared by runs that trained for longer) and best
-    (lowest MAE up to that step). ``ValueError`` when the run has no validation at ``at_step``."""
+    (lowest MAE up to that step). ``config``: its ``config.json`` when already read.
+    ``ValueError`` when the run has no validation at ``at_step``."""
     workdir = pathlib.Path(workdir)
     records = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines() if line.strip()]
     vals = [r for r in records if "val/mae" in r]
@@ -114,8 +118,7 @@ def run_records(workdir, at_step: int | None = None) -> dict:
         vals = [r for r in vals if r["step"] <= at_step]
         steps = at_step
         times = [r["time"] for r in records if "time" in r and r["step"] <= at_step]
-    cfg = json.loads((workdir / "config.json").read_text())
-    model = cfg.get("model", {})
+    model = (read_config(workdir) if config is None else config).get("model", {})
     return {"run": workdir.name, "propagation": model.get("propagation"), "perturbation": model.get("perturbation"),
             "steps": steps, "minutes": (max(times) - min(times)) / 60 if len(times) > 1 else float("nan"),
             "start": next((r for r in vals if r["step"] == 0), None),
@@ -194,13 +197,14 @@ def main(argv=None) -> int:
                         help="score every run at its validation of this step (one budget for runs of several lengths)")
     args = parser.parse_args(argv)
     try:
-        root = common_data_root(args.workdirs)
+        configs = {w: read_config(w) for w in args.workdirs}
+        root = common_data_root(configs)
     except (OSError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     priors = prior_metrics(root)
     try:
-        runs = [run_records(w, args.at_step) for w in args.workdirs]
+        runs = [run_records(w, args.at_step, configs[w]) for w in args.workdirs]
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

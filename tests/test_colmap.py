@@ -347,9 +347,14 @@ def test_text_and_binary_imports_are_identical(scene, converted):
 
 
 def test_model_writers_round_trip(scene, tmp_path):
-    for fmt in ("txt", "bin"):
-        colmap_model.write_model(scene.model, tmp_path / fmt, fmt=fmt)
-        back = colmap_model.read_model(tmp_path / fmt)
+    colmap_model.write_model(scene.model, tmp_path / "bin", fmt="bin")
+    colmap_model.write_model(scene.model, tmp_path / "txt", fmt="txt")
+    # The text model as a Windows editor saves it: a UTF-8 byte-order mark and CRLF line ends.
+    (tmp_path / "windows").mkdir()
+    for f in (tmp_path / "txt").iterdir():
+        (tmp_path / "windows" / f.name).write_bytes(b"\xef\xbb\xbf" + f.read_bytes().replace(b"\n", b"\r\n"))
+    for folder in ("txt", "bin", "windows"):
+        back = colmap_model.read_model(tmp_path / folder)
         assert back.cameras.keys() == scene.model.cameras.keys() and back.images.keys() == scene.model.images.keys()
         for cid, cam in scene.model.cameras.items():
             b = back.cameras[cid]

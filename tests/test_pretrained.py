@@ -74,3 +74,30 @@ def test_unactionable_library_warnings_are_dropped_and_others_kept(caplog):
         absl_logging.warning("something the user should read")
     messages = [r.getMessage() for r in caplog.records]
     assert messages == ["something the user should read"]
+
+
+def test_pretrained_patchmatchnet_conversion_is_whole_under_concurrency(tmp_path):
+    # Two processes that find no converted copy convert at once (test workers, two evaluations):
+    # both load a whole export and no staging folder is left. A copy cut short (a model config
+    # without the rest, as an interrupted conversion left it) is converted again.
+    import os
+    import subprocess
+    import sys
+
+    ckpt = shared_path("reference", "patchmatchnet", "model_000007.ckpt")
+    out = tmp_path / "ds_pmnet_jax" / "patchmatchnet"
+    out.mkdir(parents=True)
+    (out / "model_config.json").write_text("{}")
+    env = dict(os.environ, XDG_CACHE_HOME=str(tmp_path), DS_PMNET_PATCHMATCHNET_CKPT=str(ckpt),
+               JAX_PLATFORMS="cpu")
+    code = ("import jax, numpy as np; from ds_pmnet_jax import checkpoints; "
+            "v, c = checkpoints.load_variables('pretrained:patchmatchnet'); "
+            "print(sum(np.size(x) for x in jax.tree_util.tree_leaves(v['params'])), "
+            "checkpoints.eval_defaults('pretrained:patchmatchnet').num_views)")
+    procs = [subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True) for _ in range(2)]
+    for proc in procs:
+        stdout, stderr = proc.communicate(timeout=300)
+        assert proc.returncode == 0, stderr[-3000:]
+        assert stdout.split()[-2:] == ["221925", "5"], stdout
+    assert sorted(p.name for p in out.parent.iterdir()) == ["patchmatchnet"]

@@ -119,7 +119,7 @@ def _fake_run(workdir, root, synthetic_settings, lasts):
            "data": {"root": str(root), "synthetic": synthetic_settings}}
     (workdir / "config.json").write_text(json.dumps(cfg))
     records = [{"step": 10 * (i + 1), "train/loss": 1.0, "time": float(i)} for i in range(2)]
-    records += [{"step": 20, "time": 2.0, **last} for last in lasts]
+    records += [{"step": 10 * (i + 1), "time": 2.0 + i, **val} for i, val in enumerate(lasts)]  # at 10, 20
     (workdir / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
 
 
@@ -163,7 +163,10 @@ def test_testbed_report_priors_and_seed_rows(tmp_path, capsys):
     text = report.seed_table(runs, prior_within=2.0)
     assert "| full | 3 | 0.4200 ± 0.0200 |" in text and "| 14.0x |" in text  # 28 / 2
     assert "| baseline | +0.0900 (0.0200) | -6.00 (2.83) |" in text
-    # --at-step: the validation at that step stands for the last (the fake records' steps are 20).
+    # --at-step: the validation at that step stands for the last (the fake validations are at
+    # steps 10 and 20, so ignoring it would give the step-20 one).
+    at10 = report.run_records(tmp_path / "full_seed1", at_step=10)
+    assert at10["last"]["val/mae"] == 9.0 and at10["steps"] == 10
     assert report.run_records(tmp_path / "full_seed1", at_step=20)["last"]["val/mae"] == 0.42
     with pytest.raises(ValueError, match="no validation at step 100"):
         report.run_records(tmp_path / "full_seed1", at_step=100)

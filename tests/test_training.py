@@ -9,6 +9,7 @@ the time is XLA compilation of the train step (~30 s per device layout on the 2-
 subprocess runs share a persistent compilation cache.
 """
 
+import dataclasses
 import json
 import os
 import shutil
@@ -323,6 +324,22 @@ def test_schedule_and_matcher_rate_closed_form():
         for top, base in (("features", 1e-3), ("plane_indicator", 1e-3), ("matcher1", 1e-5), ("matcher4", 1e-5)):
             leaf = jax.tree_util.tree_leaves(updates[top])[0]
             np.testing.assert_allclose(np.asarray(leaf), -base * factor, rtol=1e-4, err_msg=f"{top} at step {t}")
+    # The Plane Indicator at a rate of its own (a partition only when it is set).
+    optim = dataclasses.replace(optim, plane_indicator_learning_rate=1e-4)
+    tx = training.make_optimizer(optim, steps_per_epoch=2)
+    state = tx.init(params)
+    for t, factor in enumerate(factors):
+        updates, state = tx.update(grads, state, params)
+        for top, base in (("features", 1e-3), ("plane_indicator", 1e-4), ("matcher1", 1e-5)):
+            leaf = jax.tree_util.tree_leaves(updates[top])[0]
+            np.testing.assert_allclose(np.asarray(leaf), -base * factor, rtol=1e-4, err_msg=f"{top} at step {t}")
+    # A model without a Plane Indicator (fixed propagation) trains as without the rate.
+    fixed = {k: v for k, v in params.items() if k != "plane_indicator"}
+    ref_tx = training.make_optimizer(dataclasses.replace(optim, plane_indicator_learning_rate=0.0), 2)
+    got, _ = tx.update({k: grads[k] for k in fixed}, tx.init(fixed), fixed)
+    want, _ = ref_tx.update({k: grads[k] for k in fixed}, ref_tx.init(fixed), fixed)
+    for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     sched = training.piecewise_schedule(1e-3, 100, (5, 9, 13), 0.2)
     for step, want in ((0, 1e-3), (499, 1e-3), (500, 2e-4), (899, 2e-4), (900, 4e-5), (1300, 8e-6)):
         np.testing.assert_allclose(float(sched(step)), want, rtol=1e-6)

@@ -47,6 +47,9 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from ds_pmnet_jax.data.text import fail as _fail
+from ds_pmnet_jax.data.text import read_lines
+
 __all__ = [
     "ColmapCamera",
     "ColmapImage",
@@ -260,11 +263,6 @@ def rotmat_to_qvec(R) -> np.ndarray:
 # ---------------------------------------------------------------------------------------------
 
 
-def _fail(path, line: int | None, msg: str) -> ValueError:
-    where = os.fspath(path) + (f", line {line}" if line is not None else "")
-    return ValueError(f"{where}: {msg}")
-
-
 def _undistort_hint(path) -> str:
     sparse = os.path.dirname(os.fspath(path)) or "."
     return (
@@ -307,16 +305,9 @@ def _check_qvec(path, line, image_id: int, qvec) -> None:
 
 
 def _text_lines(path) -> list[str]:
-    """The file's lines (1-based line ``i`` is element ``i - 1``), whitespace-stripped."""
-    with open(path, "rb") as f:
-        raw = f.read()
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError as e:
-        raise _fail(path, None, f"not UTF-8 text ({e}); a binary model must be named *.bin") from None
-    if "\x00" in text:
-        raise _fail(path, None, "contains NUL bytes (a binary file named .txt?)")
-    return [ln.strip() for ln in text.replace("\r\n", "\n").replace("\r", "\n").split("\n")]
+    """The file's lines (1-based line ``i`` is element ``i - 1``), whitespace-stripped; a leading
+    UTF-8 byte-order mark is dropped (:func:`ds_pmnet_jax.data.text.read_lines`)."""
+    return [ln.strip() for ln in read_lines(path, binary_hint="a binary model must be named *.bin")]
 
 
 def _is_skip(line: str) -> bool:

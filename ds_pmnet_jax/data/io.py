@@ -32,6 +32,9 @@ from collections.abc import Callable, Iterator
 import cv2
 import numpy as np
 
+from ds_pmnet_jax.data.text import fail as _fail
+from ds_pmnet_jax.data.text import read_lines as _read_lines
+
 __all__ = [
     "Camera",
     "DEPTH_LINE_CONVENTIONS",
@@ -87,34 +90,12 @@ class Camera:
     num_depth: int | None = None
 
 
-def _fail(path, line: int | None, msg: str) -> ValueError:
-    where = f"{os.fspath(path)}" + (f", line {line}" if line is not None else "")
-    return ValueError(f"{where}: {msg}")
-
-
 def _read_text(path) -> list[tuple[int, list[str]]]:
-    """Non-blank lines of a text file as (1-based line number, whitespace tokens).
-
-    Accepts ``\\n``, ``\\r\\n`` and ``\\r`` line ends, blank lines, trailing whitespace and a
-    leading UTF-8 byte-order mark.
-    """
-    with open(path, "rb") as f:
-        raw = f.read()
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError as e:
-        raise _fail(path, None, f"not UTF-8/ASCII text ({e})") from None
-    if text.startswith("\ufeff"):  # a UTF-8 byte-order mark (Windows editors)
-        text = text[1:]
-    if "\x00" in text:
-        raise _fail(path, None, "contains NUL bytes (binary file?)")
-    lines = text.replace("\r\n", "\n").replace("\r", "\n").split("\n")
-    out = []
-    for number, line in enumerate(lines, start=1):
-        tokens = line.split()
-        if tokens:
-            out.append((number, tokens))
-    return out
+    """Non-blank lines of a text file as (1-based line number, whitespace tokens)
+    (:func:`ds_pmnet_jax.data.text.read_lines`: any line end, a leading UTF-8 byte-order mark; trailing whitespace
+    and blank lines are fine)."""
+    return [(number, tokens) for number, line in enumerate(_read_lines(path), start=1)
+            if (tokens := line.split())]
 
 
 def _parse_float(path, line: int, token: str, what: str) -> float:

@@ -69,6 +69,7 @@ __all__ = [
     "read_stored_view",
     "read_cam_file",
     "read_test_view",
+    "view_image_path",
     "fit_views",
     "map_fitter",
     "read_reference_map",
@@ -476,7 +477,7 @@ def _sample(*, scene: str, ref_id: int, view_ids, stacked: np.ndarray, K: np.nda
     return {
         "images": stacked.astype(np.float32) / np.float32(255.0),
         "K": K.astype(np.float32),
-        "E": np.stack([v.E for v in views]).astype(np.float64).astype(np.float32),
+        "E": np.stack([v.E for v in views]).astype(np.float32),
         "depth_range": np.array([dmin, dmax], np.float32),
         "depth_gt": depth_gt,
         "mask": depth_in_range(depth_gt, dmin, dmax),
@@ -601,11 +602,16 @@ def read_test_view(scene_dir: pathlib.Path, vid: int, *, cams_dir: str, images_d
     """View ``vid`` of a scene in the test layout (its cam, then its image); raises
     :class:`ViewError` naming the file that is missing or unreadable."""
     cam = read_cam_file(scene_dir / cams_dir / f"{vid:08d}_cam.txt", num_depth=num_depth, depth_line=depth_line)
-    folder = scene_dir / images_dir
+    return read_stored_view(view_image_path(scene_dir / images_dir, vid), cam)
+
+
+def view_image_path(folder: pathlib.Path, vid: int) -> pathlib.Path:
+    """The image of view ``vid`` in a test layout's image ``folder`` (:func:`find_image`); a
+    :class:`ViewError` naming ``folder/{vid:08d}.jpg`` when there is none."""
     path = find_image(folder, f"{vid:08d}")
     if path is None:
         raise ViewError(folder / f"{vid:08d}.jpg", "image missing (no .jpg, .png or .jpeg)")
-    return read_stored_view(path, cam)
+    return path
 
 
 def gt_depth_path(scene_dir: pathlib.Path, vid: int) -> pathlib.Path:
@@ -791,11 +797,7 @@ class SceneReader:
         return self._digests[key]
 
     def image_path(self, vid: int) -> pathlib.Path:
-        folder = self.scene_dir / self.images_dir
-        found = find_image(folder, f"{vid:08d}")
-        if found is None:
-            raise ViewError(folder / f"{vid:08d}.jpg", "image missing (no .jpg, .png or .jpeg)")
-        return found
+        return view_image_path(self.scene_dir / self.images_dir, vid)
 
     def gt_path(self, vid: int) -> pathlib.Path:
         return gt_depth_path(self.scene_dir, vid)
@@ -813,36 +815,40 @@ class SceneReader:
             self._bad[vid] = e
             raise
 
-    def _prepare(self, ref_id: int, image_shape: tuple[int, int]):
-        return map_fitter(image_shape, self.image_path(ref_id), height=self.height, width=self.width,
+    def _fitter(self, ref: StoredView):
+        """The function that brings the reference's stored-size maps to the network's size."""
+        return map_fitter(ref.image.shape[:2], ref.path, height=self.height, width=self.width,
                           multiple=self.multiple, half_pixel=self.half_pixel)
 
-    def _reference_map(self, path, ref_id: int, image_shape, read, what: str, hint: str = ""):
-        image_shape = tuple(image_shape) if image_shape is not None else self._view(ref_id).image.shape[:2]
-        value = read_reference_map(path, read, image_shape, what, hint)
-        return None if value is None else self._prepare(ref_id, image_shape)(value)
-
-    def depth_gt(self, ref_id: int, image_shape: tuple[int, int] | None = None) -> np.ndarray | None:
+    def depth_gt(self, ref_id: int) -> np.ndarray | None:
         """The reference's GT depth at the network's size, ``[H, W]`` float32 with 0 = invalid,
         or None without a ``depth_gt`` file.
 
-        ``image_shape`` is the stored reference image's ``(H0, W0)`` (read from the image when
-        not given). Raises ``ViewError`` naming the file when it is unreadable, has more than one
-        channel, or differs in size from the image.
+        Raises ``ViewError`` naming the file when it is unreadable, has more than one channel,
+        or differs in size from the image (or when the reference itself is unusable).
         """
-        depth = self._reference_map(self.gt_path(ref_id), ref_id, image_shape, io.read_pfm, "GT depth",
-                                    " (one channel expected)")
-        return None if depth is None else clean_depth(depth)
+        ref = self._view(ref_id)
+        return self._depth_gt(ref_id, ref, self._fitter(ref))
 
-    def object_mask(self, ref_id: int, image_shape: tuple[int, int] | None = None) -> np.ndarray | None:
+    def object_mask(self, ref_id: int) -> np.ndarray | None:
         """The reference's ``masks/`` object mask (``> 127`` is object) at the network's size,
         ``[H, W]`` bool, or None without one. Raises ``ViewError`` like :meth:`depth_gt`."""
-        mask = self._reference_map(self.mask_path(ref_id), ref_id, image_shape, read_mask_png, "mask")
-        return None if mask is None else np.asarray(mask, bool)
+        ref = self._view(ref_id)
+        return self._object_mask(ref_id, ref, self._fitter(ref))
 
-    def usable_sources(self, ref_id: int, notes: list[str] | None = None) -> list[int]:
-        """The first ``num_views - 1`` usable pair.txt sources of ``ref_id`` (unusable ones are
-        skipped and noted; too few usable ones repeat cyclically, best first)."""
+    def _depth_gt(self, ref_id: int, ref: StoredView, prepare) -> np.ndarray | None:
+        depth = read_reference_map(self.gt_path(ref_id), io.read_pfm, ref.image.shape[:2], "GT depth",
+                                   " (one channel expected)")
+        return None if depth is None else clean_depth(prepare(depth))
+
+    def _object_mask(self, ref_id: int, ref: StoredView, prepare) -> np.ndarray | None:
+        mask = read_reference_map(self.mask_path(ref_id), read_mask_png, ref.image.shape[:2], "mask")
+        return None if mask is None else np.asarray(prepare(mask), bool)
+
+    def usable_sources(self, ref_id: int, notes: list[str] | None = None) -> list[tuple[int, StoredView]]:
+        """The first ``num_views - 1`` usable pair.txt sources of ``ref_id`` as ``(id, view)``,
+        read once here for the sample (unusable ones are skipped and noted; too few usable ones
+        repeat cyclically, best first)."""
         need = self.num_views - 1
         if need == 0:
             return []
@@ -854,12 +860,10 @@ class SceneReader:
             if len(usable) == need:
                 break
             try:
-                self._view(sid)
+                usable.append((sid, self._view(sid)))
             except ViewError as e:
                 if notes is not None:
                     notes.append(f"view {ref_id}: source {sid} skipped ({e.file}: {e.message})")
-                continue
-            usable.append(sid)
         if not usable:
             raise ViewError(self.scene_dir / "pair.txt", f"view {ref_id}: none of its sources {listed} is usable")
         return [usable[i % len(usable)] for i in range(need)]
@@ -874,15 +878,15 @@ class SceneReader:
         ``depth_gt`` is all 0 and ``mask`` all False). Raises ``ViewError`` for an unusable view.
         """
         ref = self._view(ref_id)
-        view_ids = [ref_id] + self.usable_sources(ref_id, notes)
-        views = [ref] + [self._view(v) for v in view_ids[1:]]
+        sources = self.usable_sources(ref_id, notes)
+        view_ids = [ref_id] + [sid for sid, _ in sources]
+        views = [ref] + [view for _, view in sources]
         stacked, K, prepare = fit_views(views, view_ids, height=self.height, width=self.width,
                                         multiple=self.multiple, half_pixel=self.half_pixel)
-        shape = ref.image.shape[:2]
-        object_mask = self.object_mask(ref_id, shape)
+        object_mask = self._object_mask(ref_id, ref, prepare)
         depth_gt, gt_error = None, None
         try:
-            depth_gt = self.depth_gt(ref_id, shape)
+            depth_gt = self._depth_gt(ref_id, ref, prepare)
         except ViewError as e:  # only the GT-dependent outputs are lost
             gt_error = e
         sample = _sample(scene=self.name, ref_id=ref_id, view_ids=view_ids, stacked=stacked, K=K, views=views,
