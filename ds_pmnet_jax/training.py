@@ -208,9 +208,8 @@ def make_optimizer(optim, steps_per_epoch: int) -> optax.GradientTransformation:
         return optax.adam(schedule, b1=optim.b1, b2=optim.b2, eps=optim.adam_eps)
 
     rates = {"default": optim.learning_rate, "matcher": optim.matcher_learning_rate}
-    if optim.plane_indicator_learning_rate > 0:
-        rates["plane_indicator"] = optim.plane_indicator_learning_rate
-    own = tuple(k for k in rates if k not in ("default", "matcher"))
+    own = ("plane_indicator",) if optim.plane_indicator_learning_rate > 0 else ()
+    rates.update({name: optim.plane_indicator_learning_rate for name in own})
     tx = optax.multi_transform({label: adam(lr) for label, lr in rates.items()},
                                lambda params: param_labels(params, optim.matcher_prefix, own))
     if optim.clip_global_norm > 0:
