@@ -28,7 +28,7 @@ def child(height: int, width: int, views: int, runs: int, cache_dir: str | None,
     import jax.numpy as jnp
     import numpy as np
 
-    from ds_pmnet_jax import runtime
+    from ds_pmnet_jax import inference, runtime
     from ds_pmnet_jax.models.ds_pmnet import DSPMNet, DSPMNetConfig
     from ds_pmnet_jax.models.patchmatchnet import PatchmatchNet, PatchmatchNetConfig
 
@@ -48,7 +48,10 @@ def child(height: int, width: int, views: int, runs: int, cache_dir: str | None,
         jax.random.key(0))
     init_s = time.perf_counter() - t0
     params = sum(x.size for x in jax.tree_util.tree_leaves(variables["params"]))
-    fwd = jax.jit(lambda v, i, k, e, d, key: model.apply(v, i, k, e, d, key=key)["depth"])
+    # With the model's XLA options, as evaluate.py compiles it (inference.MODEL_COMPILER_OPTIONS).
+    options = inference.MODEL_COMPILER_OPTIONS[type(model.config).__name__]
+    fwd = jax.jit(lambda v, i, k, e, d, key: model.apply(v, i, k, e, d, key=key)["depth"],
+                  compiler_options=options or None)
     t0 = time.perf_counter()
     compiled = fwd.lower(variables, images, Ks, Es, dr, jax.random.key(2)).compile()
     compile_s = time.perf_counter() - t0

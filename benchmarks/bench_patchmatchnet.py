@@ -66,7 +66,8 @@ def child(height: int, width: int, runs: int, cache_dir: str) -> dict:
             jax.random.key(0))
     rss_before = _rss_mib()
 
-    forward = jax.jit(lambda *a: inference.make_predict_fn(PatchmatchNetConfig())(*a))
+    predict = inference.make_predict_fn(PatchmatchNetConfig())  # with the port's XLA options, as evaluate.py
+    forward = jax.jit(predict.forward, compiler_options=predict.compiler_options or None)
     t0 = time.perf_counter()
     lowered = forward.lower(*args)
     t1 = time.perf_counter()

@@ -7,7 +7,9 @@ Three models, each in its own process, one after the other, on the same real inp
 official PatchmatchNet (paper version, commit c6d2dce, paper weights ``model_000007.ckpt``, the
 eval.sh DTU settings), our PatchmatchNet port (the same paper weights, from
 ``../shared/reference/patchmatchnet/model_000007_weights.npz``) and our DS-PMNet (the shipped
-``pretrained:ds_pmnet`` weights; its speed does not depend on them).
+``pretrained:ds_pmnet`` weights; its speed does not depend on them). Ours compile with each
+model's XLA options, as ``evaluate.py`` does (``inference.MODEL_COMPILER_OPTIONS``); ``--models``
+``patchmatchnet_xla_defaults`` and ``ds_pmnet_xla_defaults`` add rows with XLA's defaults.
 
 Inputs: DTU scan24 (``../shared/data/dtu_scan24``), reference view 0 with sources 1, 10, 9, 12,
 batch 1, as our :class:`SceneReader` reads them: the 800x600 JPEGs as they are, resized with
@@ -53,9 +55,11 @@ import bench_train_step
 ROOT = bench_patchmatchnet.REPO_ROOT
 REFERENCE = bench_patchmatchnet.SHARED / "reference" / "patchmatchnet"
 DEFAULT_OFFICIAL = REFERENCE / "official_code_c6d2dce"
-MODELS = ("official", "patchmatchnet", "ds_pmnet")
+MODELS = ("official", "patchmatchnet", "ds_pmnet", "patchmatchnet_xla_defaults", "ds_pmnet_xla_defaults")
 LABELS = {"official": "official PatchmatchNet (torch)", "patchmatchnet": "our PatchmatchNet port (JAX)",
-          "ds_pmnet": "our DS-PMNet (JAX)"}
+          "ds_pmnet": "our DS-PMNet (JAX)",
+          "patchmatchnet_xla_defaults": "our PatchmatchNet port (JAX), XLA's default options",
+          "ds_pmnet_xla_defaults": "our DS-PMNet (JAX), XLA's default options"}
 # eval.sh's DTU settings, listed stage 1, 2, 3 as the official code takes them.
 EVAL_SH_DTU = {"patchmatch_interval_scale": [0.005, 0.0125, 0.025], "propagation_range": [6, 4, 2],
                "patchmatch_iteration": [1, 2, 2], "patchmatch_num_sample": [8, 8, 16],
@@ -168,14 +172,18 @@ def ours_child(ns) -> dict:
     with np.load(ns.inputs) as f:
         args = [jax.device_put(f[k][None]) for k in ("images", "K", "E", "depth_range")] + [jax.random.key(0)]
     t0 = time.perf_counter()
-    if ns.child == "patchmatchnet":
+    if ns.child.startswith("patchmatchnet"):
         with np.load(REFERENCE / "model_000007_weights.npz") as f:
             variables, model_config = params_from_state_dict({k: f[k] for k in f.files}), PatchmatchNetConfig()
     else:
         variables, model_config = checkpoints.load_variables(checkpoints.resolve("pretrained:ds_pmnet"))
     variables = jax.device_put(variables)
     t1 = time.perf_counter()
-    compiled = jax.jit(inference.make_predict_fn(model_config).fn).lower(variables, *args).compile()
+    # The forward as evaluate.py compiles it: with the model's XLA options (inference.MODEL_COMPILER_OPTIONS),
+    # or with XLA's defaults for the *_xla_defaults rows.
+    predict = inference.make_predict_fn(model_config, {} if ns.child.endswith("_xla_defaults") else None)
+    forward = jax.jit(predict.forward, compiler_options=predict.compiler_options or None)
+    compiled = forward.lower(variables, *args).compile()
     t2 = time.perf_counter()
     jax.block_until_ready(compiled(variables, *args))
     t3 = time.perf_counter()
@@ -271,7 +279,7 @@ def main(argv=None) -> int:
                    "of the checkout, else ../shared/reference/patchmatchnet/model_000007.ckpt)")
     p.add_argument("--official-python", default=sys.executable, help="the interpreter, with torch, for the "
                    "official model's process (default: this one)")
-    p.add_argument("--models", default=",".join(MODELS), help="which of " + ", ".join(MODELS))
+    p.add_argument("--models", default=",".join(MODELS[:3]), help="which of " + ", ".join(MODELS))
     p.add_argument("--threads", type=int, default=2, help="torch threads and CPUs per process (0: the defaults)")
     p.add_argument("--attempts", type=int, default=3, help="tries per measurement when runs are noisy")
     p.add_argument("--min-cpu-share", type=float, default=0.9, help="repeat a run whose process had less than "

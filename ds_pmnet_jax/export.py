@@ -9,6 +9,7 @@ writes into ``--out``:
     model.jaxexport     the serialized StableHLO function (``jax.export.Exported.serialize``)
     weights.npz         its first argument, the model's variables as a flat list ``w0000, w0001, ...``
     signature.json      the inputs' names, shapes and dtypes, the outputs' names, the model config
+                        and the XLA compile options the model runs best with
 
 Running it needs JAX and numpy only, neither Flax nor this package::
 
@@ -22,6 +23,13 @@ Running it needs JAX and numpy only, neither Flax nor this package::
     weights = [w[f"w{i:04d}"] for i in range(len(w.files))]
     key = np.array([0, 0], np.uint32)  # the data of jax.random.key(0): [0, seed] for a seed < 2**32
     out = run.call(weights, images, K, E, depth_range, key)   # a dict: out["depth"] [B, H, W], ...
+
+The artifact is StableHLO, compiled where it runs. ``signature.json``'s ``compiler_options`` are
+the XLA options ``evaluate.py`` compiles the model with (``inference.MODEL_COMPILER_OPTIONS``;
+the port's forward is faster and smaller with them on a CPU); pass them to the compile::
+
+    options = json.loads((d / "signature.json").read_text())["compiler_options"]
+    out = jax.jit(run.call, compiler_options=options or None)(weights, images, K, E, depth_range, key)
 
 The function is ``inference.make_predict_fn``'s forward (eval mode) with the variables as an
 argument, so it computes what ``model.apply`` computes for the same variables, inputs and key
@@ -85,7 +93,7 @@ def export_model(checkpoint: str, out_dir, *, num_views: int, height: int, width
 
     def forward(weights, images, K, E, depth_range, key_data):
         params = jax.tree_util.tree_unflatten(treedef, weights)
-        res = predict(params, images, K, E, depth_range, jax.random.wrap_key_data(key_data))
+        res = predict.forward(params, images, K, E, depth_range, jax.random.wrap_key_data(key_data))
         return {k: res[k] for k in names}
 
     weight_specs = [jax.ShapeDtypeStruct(np.shape(w), np.asarray(w).dtype) for w in leaves]
@@ -101,6 +109,7 @@ def export_model(checkpoint: str, out_dir, *, num_views: int, height: int, width
         "outputs": {k: {"shape": list(a.shape), "dtype": str(a.dtype)}
                     for k, a in jax.tree_util.tree_unflatten(exported.out_tree, exported.out_avals).items()},
         "model_config": config_lib.to_dict(model_config),
+        "compiler_options": predict.compiler_options,
         "checkpoint": str(checkpoint),
         "jax_version": jax.__version__,
     }

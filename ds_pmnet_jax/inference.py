@@ -81,10 +81,21 @@ __all__ = [
 # ---------------------------------------------------------------------------------------------
 
 
-@functools.partial(jax.jit, static_argnames=("model_config",))
-def _predict_patchmatchnet(variables, images, K, E, depth_range, key, *, model_config):
-    # Module-level and jitted with the (hashable, frozen) config static: JAX's own cache then
-    # compiles once per (config, input shapes) for the whole process.
+# XLA:CPU compile options of each model's forward (``jax.jit(compiler_options=...)``, so they
+# apply to that function alone, not to the process). They differ by model because the two
+# forwards are different work: the port's is elementwise and gather work on full cost volumes,
+# which YNNPACK's fusions run slowly and which the concurrency-optimised scheduler keeps live
+# several volumes at a time; DS-PMNet's forward was laid out (one view at a time, row windows)
+# under XLA's defaults, and the memory-minimising scheduler gives it more temporaries, not fewer.
+# benchmarks/bench_vs_official.py measures both settings (its ``*_xla_defaults`` models).
+MODEL_COMPILER_OPTIONS = {
+    "PatchmatchNetConfig": {"xla_cpu_experimental_ynn_fusion_type": "",
+                            "xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED"},
+    "DSPMNetConfig": {},
+}
+
+
+def _patchmatchnet_forward(variables, images, K, E, depth_range, key, *, model_config):
     if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
         out = PatchmatchNet(model_config).apply(variables, images, K, E, depth_range, key=key)
     else:  # the initial uniform draw itself (e.g. torch_rng.OfficialEvalDraws)
@@ -92,10 +103,21 @@ def _predict_patchmatchnet(variables, images, K, E, depth_range, key, *, model_c
     return {"depth": out["depth"], "confidence": out["confidence"]}
 
 
-@functools.partial(jax.jit, static_argnames=("model_config",))
-def _predict_ds_pmnet(variables, images, K, E, depth_range, key, *, model_config):
+def _ds_pmnet_forward(variables, images, K, E, depth_range, key, *, model_config):
     out = DSPMNet(model_config).apply(variables, images, K, E, depth_range, key=key)
     return {k: out[k] for k in ("depth", "confidence", "uncertainty", "flow", "mixture_confidence")}
+
+
+def _jit_forward(forward, compiler_options: dict):
+    # compiler_options apply only to a top-level jit: a predictor called inside another jit (an
+    # export, a user's own jit) must call ``Predictor.forward`` instead.
+    return jax.jit(forward, static_argnames=("model_config",), compiler_options=compiler_options or None)
+
+
+# Module-level and jitted with the (hashable, frozen) config static: JAX's own cache then
+# compiles once per (config, input shapes) for the whole process.
+_predict_patchmatchnet = _jit_forward(_patchmatchnet_forward, MODEL_COMPILER_OPTIONS["PatchmatchNetConfig"])
+_predict_ds_pmnet = _jit_forward(_ds_pmnet_forward, MODEL_COMPILER_OPTIONS["DSPMNetConfig"])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,11 +131,20 @@ class Predictor:
     names in ``outputs`` beyond those may add ``uncertainty [B, H, W]`` and ``flow [B, M, h, w,
     2]`` (plane flow in pixels of its level). DS-PMNet's dict also holds ``mixture_confidence
     [B, H, W]``, the predicted ``P(|z - mu| < R2)`` at the finest level (not written to disk).
+
+    Calling it runs ``fn``, jitted with ``compiler_options`` (the model's XLA options, see
+    :data:`MODEL_COMPILER_OPTIONS`). XLA takes compile options only at the top-level jit, so to
+    use the forward inside a jit or an export of your own, wrap ``forward`` and pass
+    ``compiler_options`` to that outer ``jax.jit``.
     """
 
     model_config: Any
     outputs: tuple[str, ...]
-    fn: Callable
+    fn: Callable  # jitted, with compiler_options: call it at the top level (not inside a jit)
+    # The same function, not jitted, to compose into a jit or an export of your own (None for a
+    # predictor that is only called, such as a test's stand-in).
+    forward: Callable | None = None
+    compiler_options: dict = dataclasses.field(default_factory=dict, compare=False)
     # Input shapes this predictor has compiled for (to say "compiling..." before a new one). It is
     # the predictor's own record: a second predictor for the same model in one process says
     # "compiling" for a shape that jit's in-memory cache already holds (evaluate.py makes one).
@@ -130,19 +161,30 @@ class Predictor:
         return new
 
 
-def make_predict_fn(model_config) -> Predictor:
+def make_predict_fn(model_config, compiler_options: dict | None = None) -> Predictor:
     """The jitted forward of the model that ``model_config`` describes (see :class:`Predictor`).
 
     Dispatches on the config type: ``PatchmatchNetConfig`` (depth, confidence) and
     ``DSPMNetConfig`` (depth, confidence, uncertainty E[sigma2], plane flow at full size).
+
+    Args:
+      model_config: the model.
+      compiler_options: XLA compile options of the forward (``jax.jit``'s ``compiler_options``,
+        e.g. ``{"xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED"}``); None: the model's
+        own, :data:`MODEL_COMPILER_OPTIONS`; ``{}``: XLA's defaults. An option this jaxlib does
+        not know fails at the first call, naming it.
     """
-    if isinstance(model_config, PatchmatchNetConfig):
-        fn = functools.partial(_predict_patchmatchnet, model_config=model_config)
-        return Predictor(model_config, ("depth", "confidence"), fn)
-    if isinstance(model_config, DSPMNetConfig):
-        fn = functools.partial(_predict_ds_pmnet, model_config=model_config)
-        return Predictor(model_config, ("depth", "confidence", "uncertainty", "flow"), fn)
-    raise ValueError(f"no inference for model config type {type(model_config).__name__}")
+    kind = type(model_config).__name__
+    if kind not in MODEL_COMPILER_OPTIONS:
+        raise ValueError(f"no inference for model config type {kind}")
+    jitted = {"PatchmatchNetConfig": _predict_patchmatchnet, "DSPMNetConfig": _predict_ds_pmnet}[kind]
+    options = MODEL_COMPILER_OPTIONS[kind] if compiler_options is None else dict(compiler_options)
+    if options != MODEL_COMPILER_OPTIONS[kind]:  # a jit of its own: the module-level one keeps its options
+        jitted = _jit_forward(jitted.__wrapped__, options)
+    outputs = ("depth", "confidence") if kind == "PatchmatchNetConfig" else ("depth", "confidence", "uncertainty",
+                                                                            "flow")
+    return Predictor(model_config, outputs, functools.partial(jitted, model_config=model_config),
+                     functools.partial(jitted.__wrapped__, model_config=model_config), options)
 
 
 @functools.partial(jax.jit, static_argnames=("model_config",))
@@ -483,22 +525,11 @@ def infer_scene(predict: Predictor, variables, dataset_or_scene_dir, *, num_view
         paths = view_output_paths(out_dir, vid)
         has_mask = reader.mask_path(vid).is_file()
         files = _network_files(paths, predict.outputs, has_mask)
-        if skip_existing and all(p.is_file() for p in files):
-            differences = None if made_by is None else record_differences(reader, out_dir, vid, made_by)
-            if differences:
-                raise ValueError(f"{out_dir}: view {vid} was made otherwise ({'; '.join(differences)}); "
-                                 "recompute it (skip_existing=False) or write into another folder")
-            redo = [f"a damaged output, computed again: {why}"
-                    for f in files if f.suffix == ".pfm" and (why := io.pfm_problem(f))]
-            if made_by is not None and differences is None:  # stopped before its record, or an older version
-                redo.append(f"no record of what made its outputs ({paths['record']}), computed again")
-            for why in redo:  # another program's or a disk's damage: recompute, never keep it
-                log(f"{reader.name} view {vid}: {why}")
-            if not redo:
-                report.skipped.append(vid)
-                if pictures:
-                    _render_missing_pictures(reader, vid, paths, predict.outputs, report, error_max)
-                continue
+        if skip_existing and _outputs_kept(reader, out_dir, vid, paths, files, made_by, log):
+            report.skipped.append(vid)
+            if pictures:
+                _render_missing_pictures(reader, vid, paths, predict.outputs, report, error_max)
+            continue
         start = time.perf_counter()
         noted = len(report.notes)
         try:
@@ -551,6 +582,29 @@ def infer_scene(predict: Predictor, variables, dataset_or_scene_dir, *, num_view
             report.failures.append(ViewFailure(vid, "load", e.file, e.message))
     return report
 
+
+def _outputs_kept(reader: SceneReader, out_dir: pathlib.Path, vid: int, paths: dict, files: list, made_by,
+                  log) -> bool:
+    """Whether a rerun keeps view ``vid``'s outputs: all ``files`` exist, none is damaged, and
+    (with ``made_by``) its record says the same settings and inputs made them; each reason to
+    compute it again is logged.
+
+    Raises:
+      ValueError: the record says the outputs were made otherwise.
+    """
+    if not all(p.is_file() for p in files):
+        return False
+    differences = None if made_by is None else record_differences(reader, out_dir, vid, made_by)
+    if differences:
+        raise ValueError(f"{out_dir}: view {vid} was made otherwise ({'; '.join(differences)}); "
+                         "recompute it (skip_existing=False) or write into another folder")
+    redo = [f"a damaged output, computed again: {why}"
+            for f in files if f.suffix == ".pfm" and (why := io.pfm_problem(f))]
+    if made_by is not None and differences is None:  # stopped before its record, or an older version
+        redo.append(f"no record of what made its outputs ({paths['record']}), computed again")
+    for why in redo:  # another program's or a disk's damage: recompute, never keep it
+        log(f"{reader.name} view {vid}: {why}")
+    return not redo
 
 def _render_missing_pictures(reader: SceneReader, vid: int, paths: dict, outputs, report: SceneReport, error_max):
     """Missing pictures of a done view, from its files on disk (no forward); the GT is read only

@@ -391,6 +391,30 @@ def expected_index(prob: jax.Array) -> jax.Array:
     return jnp.sum(jnp.arange(num, dtype=prob.dtype)[None, :, None, None] * prob, axis=1)
 
 
+def window_mass(prob: jax.Array, centre: jax.Array, before: int, after: int) -> jax.Array:
+    """Probability mass of the hypotheses ``centre - before .. centre + after``: both models'
+    confidence.
+
+    Args:
+      prob: ``[B, D, H, W]`` (a distribution over D).
+      centre: ``[B, H, W]`` integer hypothesis indices in ``[0, D - 1]``.
+      before, after: how many hypotheses below and above the centre the window holds; indices
+        outside ``[0, D - 1]`` count as zero mass.
+
+    Returns:
+      ``[B, H, W]``, ``sum_{k = c - before}^{c + after} p_k``.
+    """
+    num = prob.shape[1]
+    # Summed plane by plane in ascending k, the official PatchmatchNet's order: the recorded
+    # confidences are bit-equal to this form, not to a masked reduction over D (XLA orders
+    # that sum its own way).
+    padded = jnp.pad(prob, ((0, 0), (before, after), (0, 0), (0, 0)))
+    window = padded[:, 0:num]
+    for shift in range(1, before + after + 1):
+        window = window + padded[:, shift:shift + num]
+    return jnp.take_along_axis(window, centre[:, None].astype(jnp.int32), axis=1)[:, 0]
+
+
 # ---------------------------------------------------------------------------------------------
 # Upsampling of depth-like maps
 # ---------------------------------------------------------------------------------------------

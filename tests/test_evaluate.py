@@ -2,7 +2,8 @@
 
 Small and fast: procedural scenes from ``ds_pmnet_jax.data.synthetic`` at 64x80 (exact GT
 depth), PatchmatchNet with the paper weights (``../shared/reference/patchmatchnet``, converted
-with numpy only). Every scene here has the same input shape, so the forward compiles once.
+with numpy only). Every scene here has the same input shape, so the forward compiles once (and
+twice more in the test of the XLA options).
 
 References: the outputs on disk are compared with an independent route to the same numbers --
 ``TestFolderDataset`` samples run through the forward with the documented key
@@ -356,6 +357,30 @@ def test_eval_config_and_random_init_shapes(weights):
     expected = jax.tree_util.tree_map(lambda a: (a.shape, a.dtype), weights[1])
     assert jax.tree_util.tree_map(lambda a: (a.shape, a.dtype), abstract) == expected
 
+
+def test_predictors_compile_with_their_models_options_and_compute_the_same(weights, scenes):
+    """The port's forward with its XLA options (inference.MODEL_COMPILER_OPTIONS) against XLA's
+    defaults: the options reach the compiler (no YNNPACK fusion is left, the temporaries
+    shrink), the maps agree, and an option XLA does not know fails naming it."""
+    tuned = inference.make_predict_fn(PatchmatchNetConfig())
+    defaults = inference.make_predict_fn(PatchmatchNetConfig(), {})
+    assert tuned.compiler_options == inference.MODEL_COMPILER_OPTIONS["PatchmatchNetConfig"] != {}
+    assert defaults.compiler_options == {}
+    assert inference.make_predict_fn(DSPMNetConfig()).compiler_options == inference.MODEL_COMPILER_OPTIONS[
+        "DSPMNetConfig"]
+    s = layouts.TestFolderDataset(scenes["good"], num_views=5)[0]
+    args = (weights[1], s["images"][None], s["K"][None], s["E"][None], s["depth_range"][None], jax.random.key(3))
+    compiled = {name: jax.jit(p.forward, compiler_options=p.compiler_options or None).lower(*args).compile()
+                for name, p in (("tuned", tuned), ("defaults", defaults))}
+    assert "ynn_fusion" in compiled["defaults"].as_text() and "ynn_fusion" not in compiled["tuned"].as_text()
+    temp = {k: c.memory_analysis().temp_size_in_bytes for k, c in compiled.items()}
+    assert temp["tuned"] < temp["defaults"], temp
+    a, b = tuned(*args), defaults(*args)
+    np.testing.assert_allclose(np.asarray(a["depth"]), np.asarray(b["depth"]), rtol=1e-4)
+    np.testing.assert_allclose(np.asarray(a["confidence"]), np.asarray(b["confidence"]), atol=1e-4)
+    np.testing.assert_array_equal(np.asarray(compiled["tuned"](*args)["depth"]), np.asarray(a["depth"]))
+    with pytest.raises(Exception, match="xla_no_such_option"):
+        inference.make_predict_fn(PatchmatchNetConfig(), {"xla_no_such_option": True})(*args)
 
 @pytest.mark.slow
 def test_random_init_runs_end_to_end(scenes, tmp_path):

@@ -9,7 +9,7 @@ import jax
 import numpy as np
 import pytest
 
-from ds_pmnet_jax import checkpoints, export
+from ds_pmnet_jax import checkpoints, export, inference
 from ds_pmnet_jax.data import synthetic
 from ds_pmnet_jax.models import build_model
 
@@ -24,6 +24,7 @@ class Block(importlib.abc.MetaPathFinder):
             raise ImportError(f"{name} is blocked in this test")
 sys.meta_path.insert(0, Block())
 import json, pathlib
+import jax
 import numpy as np
 from jax import export
 d, io = pathlib.Path(sys.argv[1]), pathlib.Path(sys.argv[2])
@@ -31,7 +32,9 @@ run = export.deserialize(bytearray((d / "model.jaxexport").read_bytes()))
 w = np.load(d / "weights.npz")
 weights = [w[f"w{i:04d}"] for i in range(len(w.files))]
 x = np.load(io / "inputs.npz")
-out = run.call(weights, x["images"], x["K"], x["E"], x["depth_range"], np.array([0, 7], np.uint32))
+options = json.loads((d / "signature.json").read_text())["compiler_options"]
+out = jax.jit(run.call, compiler_options=options or None)(weights, x["images"], x["K"], x["E"], x["depth_range"],
+                                                          np.array([0, 7], np.uint32))
 np.savez(io / "outputs.npz", **{k: np.asarray(v) for k, v in out.items()})
 print(json.dumps(sorted(out)))
 """
@@ -53,6 +56,7 @@ def test_exported_model_runs_without_flax_and_equals_model_apply(name, tmp_path)
     assert sorted(got.files) == sorted(signature["outputs"])
 
     variables, model_config = checkpoints.load_variables(checkpoints.resolve(f"pretrained:{name}"))
+    assert signature["compiler_options"] == inference.MODEL_COMPILER_OPTIONS[type(model_config).__name__]
     # jax.random.key(7)'s data is [0, 7]: the runner's key. Jitted, as a user runs the model
     # (op by op, most of the time goes to compiling single operations).
     model = build_model(model_config)

@@ -262,6 +262,20 @@ def test_expected_index():
     np.testing.assert_allclose(np.asarray(s.expected_index(prob)), want, rtol=1e-6)
 
 
+@pytest.mark.parametrize("before,after", [(1, 2), (2, 2), (0, 0), (3, 1)])
+def test_window_mass_sums_the_window_with_zeros_outside(before, after):
+    rng = np.random.default_rng(before * 10 + after)
+    prob = jax.nn.softmax(jnp.asarray(rng.normal(size=(2, 6, 3, 4)) * 2, jnp.float32), axis=1)
+    centre = rng.integers(0, 6, size=(2, 3, 4))
+    centre[0, 0, :2] = (0, 5)  # windows that run over both ends
+    out = np.asarray(s.window_mass(prob, jnp.asarray(centre), before, after))
+    p = np.asarray(prob, np.float64)
+    for b, y, x in np.ndindex(centre.shape):
+        c = centre[b, y, x]
+        want = p[b, max(c - before, 0):c + after + 1, y, x].sum()
+        np.testing.assert_allclose(out[b, y, x], want, rtol=1e-6)
+
+
 # ---------------------------------------------------------------------------------------------
 # Upsampling
 # ---------------------------------------------------------------------------------------------
@@ -312,6 +326,7 @@ def _public_cases():
         "flow_gather_field": (lambda f: s.flow_gather(f, offs), field),
         "read_at": (lambda o: s.read_at(field[..., None], s.neighbour_positions(o)), offs),
         "expected_index": (lambda x: s.expected_index(jax.nn.softmax(x, axis=1)), u),
+        "window_mass": (lambda x: s.window_mass(jax.nn.softmax(x, axis=1), jnp.full((2, 6, 7), 3), 1, 2), u),
         "upsample_nearest": (s.upsample_nearest, field),
         "upsample_bilinear": (s.upsample_bilinear, field),
         "sort_hypotheses": (s.sort_hypotheses, u),

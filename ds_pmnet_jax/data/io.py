@@ -181,6 +181,26 @@ def read_cam(path, *, num_depth: int = 192, convention: str = "auto") -> Camera:
     check_depth_line(convention, "convention")
     if not isinstance(num_depth, (int, np.integer)) or num_depth < 2:
         raise ValueError(f"num_depth must be an integer >= 2, got {num_depth!r}")
+    (extrinsic, e_lines), (intrinsic, k_lines), (d_line, d_tokens) = _cam_blocks(path)
+    _check_pose(path, extrinsic, e_lines, intrinsic, k_lines)
+    values = [_parse_float(path, d_line, tok, "depth line") for tok in d_tokens]
+    depth_min, depth_max, depth_interval, file_num_depth = _depth_line(path, d_line, d_tokens, values,
+                                                                       convention, num_depth)
+    extrinsic.setflags(write=False)
+    intrinsic.setflags(write=False)
+    return Camera(
+        extrinsic=extrinsic,
+        intrinsic=intrinsic,
+        depth_min=float(depth_min),
+        depth_max=float(depth_max),
+        depth_interval=None if depth_interval is None else float(depth_interval),
+        num_depth=file_num_depth,
+    )
+
+
+def _cam_blocks(path):
+    """The three blocks of a ``_cam.txt``: ``((E [4, 4], line numbers), (K [3, 3], line numbers),
+    (depth line number, its tokens))``, float64, with the keywords and row lengths checked."""
     lines = _read_text(path)
     pos = 0
 
@@ -211,13 +231,17 @@ def read_cam(path, *, num_depth: int = 192, convention: str = "auto") -> Camera:
         return out, numbers
 
     keyword("extrinsic")
-    extrinsic, e_lines = matrix(4, 4, "extrinsic")
+    extrinsic = matrix(4, 4, "extrinsic")
     keyword("intrinsic")
-    intrinsic, k_lines = matrix(3, 3, "intrinsic")
-    d_line, d_tokens = next_line("the depth line")
+    intrinsic = matrix(3, 3, "intrinsic")
+    depth = next_line("the depth line")
     if pos < len(lines):
         raise _fail(path, lines[pos][0], "unexpected content after the depth line")
+    return extrinsic, intrinsic, depth
 
+
+def _check_pose(path, extrinsic: np.ndarray, e_lines: list[int], intrinsic: np.ndarray, k_lines: list[int]) -> None:
+    """:func:`read_cam`'s checks of E and K, each error naming the offending line."""
     if np.max(np.abs(extrinsic[3] - np.array([0.0, 0.0, 0.0, 1.0]))) > _LAST_ROW_TOL:
         raise _fail(path, e_lines[3], f"extrinsic last row must be 0 0 0 1, got {extrinsic[3].tolist()}")
     rot = extrinsic[:3, :3]
@@ -234,7 +258,10 @@ def read_cam(path, *, num_depth: int = 192, convention: str = "auto") -> Camera:
         if not intrinsic[row, row] > 0:
             raise _fail(path, k_lines[row], f"focal length {name} must be positive, got {intrinsic[row, row]}")
 
-    values = [_parse_float(path, d_line, tok, "depth line") for tok in d_tokens]
+
+def _depth_line(path, d_line: int, d_tokens: list[str], values: list[float], convention: str, num_depth: int):
+    """``(depth_min, depth_max, depth_interval or None, NUM_DEPTH or None)`` from the depth line's
+    numbers, read as :func:`read_cam` documents."""
     depth_interval = None
     file_num_depth = None
     n = len(values)
@@ -282,16 +309,7 @@ def read_cam(path, *, num_depth: int = 192, convention: str = "auto") -> Camera:
         raise _fail(path, d_line, f"DEPTH_MIN must be > 0, got {depth_min}")
     if not depth_max > depth_min:
         raise _fail(path, d_line, f"DEPTH_MAX ({depth_max}) must exceed DEPTH_MIN ({depth_min})")
-    extrinsic.setflags(write=False)
-    intrinsic.setflags(write=False)
-    return Camera(
-        extrinsic=extrinsic,
-        intrinsic=intrinsic,
-        depth_min=float(depth_min),
-        depth_max=float(depth_max),
-        depth_interval=None if depth_interval is None else float(depth_interval),
-        num_depth=file_num_depth,
-    )
+    return depth_min, depth_max, depth_interval, file_num_depth
 
 
 def _ambiguous_two_numbers(path, line: int, tokens: list[str], a: float, b: float, num_depth: int) -> ValueError:

@@ -161,10 +161,8 @@ def expected_index_confidence(prob: jax.Array, radius: int) -> jax.Array:
 
     ``prob [B, D, H, W]`` (softmax over D) -> ``[B, H, W]`` in [0, 1].
     """
-    num = prob.shape[1]
-    k = jnp.arange(num, dtype=prob.dtype)[None, :, None, None]
-    centre = jnp.round(samplers.expected_index(prob))[:, None]
-    return jnp.sum(jnp.where(jnp.abs(k - centre) <= radius, prob, 0.0), axis=1)
+    centre = jnp.round(samplers.expected_index(prob)).astype(jnp.int32)
+    return samplers.window_mass(prob, centre, before=radius, after=radius)
 
 
 class DSPMNet(nn.Module):

@@ -497,15 +497,8 @@ def photometric_confidence(prob: jax.Array) -> jax.Array:
     ``s[k] = p[k-1] + p[k] + p[k+1] + p[k+2]`` (zeros outside), read at the expected index
     **truncated** to an integer and clamped to ``[0, D - 1]``.
     """
-    num = prob.shape[1]
-    # Summed plane by plane, in ascending k. DS-PMNet's window (ds_pmnet.expected_index_confidence)
-    # is a masked reduction over D, which XLA sums in an order of its own: one function for both
-    # would change one model's confidence in the last bits (up to 2 ulp, measured).
-    padded = jnp.pad(prob, ((0, 0), (1, 2), (0, 0), (0, 0)))
-    window = ((padded[:, 0:num] + padded[:, 1:num + 1]) + padded[:, 2:num + 2]) + padded[:, 3:num + 3]
     index = samplers.expected_index(prob).astype(jnp.int32)  # astype truncates, like .long()
-    index = jnp.clip(index, 0, num - 1)
-    return jnp.take_along_axis(window, index[:, None], axis=1)[:, 0]
+    return samplers.window_mass(prob, jnp.clip(index, 0, prob.shape[1] - 1), before=1, after=2)
 
 
 class PatchmatchNet(nn.Module):
