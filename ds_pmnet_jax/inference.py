@@ -52,7 +52,7 @@ from tqdm.auto import tqdm
 
 from ds_pmnet_jax import config as config_lib
 from ds_pmnet_jax import viz
-from ds_pmnet_jax.data import io, layouts
+from ds_pmnet_jax.data import io, layouts, resizing
 from ds_pmnet_jax.data.layouts import SceneReader, ViewError
 from ds_pmnet_jax.models.ds_pmnet import DSPMNet, DSPMNetConfig
 from ds_pmnet_jax.models.inputs import placeholder_inputs
@@ -460,17 +460,17 @@ def _write_view(paths: dict, sample: dict, maps: dict, out_shape) -> None:
     K = np.asarray(sample["ref_K64"], np.float64)  # the cams as read, not float32-rounded
     E = np.asarray(sample["ref_E64"], np.float64)
     if (h, w) != (H, W):  # a model whose depth is coarser than its input: K for the depth map
-        K = layouts.scale_intrinsics(K, w / W, h / H)
+        K = resizing.scale_intrinsics(K, w / W, h / H)
     image = sample["image_uint8"]
     if image.shape[:2] != (h, w):
-        image = layouts.resize_views([image], K[None], None, h, w)[0][0]
+        image = resizing.resize_views([image], K[None], None, h, w)[0][0]
     dmin, dmax = sample["ref_depth_range64"]
     io.write_atomically(paths["cam"], lambda p: io.write_cam(p, E, K, dmin, dmax))
     io.write_atomically(paths["image"], lambda p: io.write_image(p, image))
     if sample["object_mask"] is not None:
         m = sample["object_mask"]
         if m.shape != (h, w):
-            m = layouts.resize_nearest(m, h, w)
+            m = resizing.resize_nearest(m, h, w)
         io.write_atomically(paths["mask"], lambda p: io.write_image(p, np.where(m, 255, 0).astype(np.uint8)))
     for name in ("uncertainty", "confidence", "depth"):  # depth last: the key file
         if name in maps:

@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from ds_pmnet_jax.data import io, layouts, pipeline
+from ds_pmnet_jax.data import io, layouts, pipeline, resizing
 
 # --------------------------------------------------------------------------------------------
 # synthetic cameras and trees
@@ -145,15 +145,15 @@ def test_select_views_random_subsets():
 
 def test_resize_nearest_indices():
     a = np.arange(8 * 12).reshape(8, 12)
-    np.testing.assert_array_equal(layouts.resize_nearest(a, 4, 6), a[::2, ::2])
-    np.testing.assert_array_equal(layouts.resize_nearest(a, 4, 6, half_pixel=True), a[1::2, 1::2])
+    np.testing.assert_array_equal(resizing.resize_nearest(a, 4, 6), a[::2, ::2])
+    np.testing.assert_array_equal(resizing.resize_nearest(a, 4, 6, half_pixel=True), a[1::2, 1::2])
     # Upsampling x4 (MVSNet convention): output x takes input round(x / 4), ties up.
     b = np.arange(3 * 2).reshape(3, 2)
-    up = layouts.resize_nearest(b, 12, 8)
+    up = resizing.resize_nearest(b, 12, 8)
     rows = [int(np.floor(y / 4 + 0.5)) for y in range(12)]
     cols = [min(int(np.floor(x / 4 + 0.5)), 1) for x in range(8)]
     np.testing.assert_array_equal(up, b[np.clip(rows, 0, 2)][:, cols])
-    assert layouts.resize_nearest(np.zeros((5, 7, 3)), 2, 3).shape == (2, 3, 3)
+    assert resizing.resize_nearest(np.zeros((5, 7, 3)), 2, 3).shape == (2, 3, 3)
 
 
 def _blob(H, W, u, v, sigma=2.5):
@@ -176,7 +176,7 @@ def test_resize_views_k_against_opencv(H2, W2):
     img = np.repeat(_blob(H, W, u, v)[:, :, None], 3, axis=2).astype(np.float32)
     s = W2 / W
     for half_pixel in (False, True):
-        out, K2, _ = layouts.resize_views(img[None], K[None], None, H2, W2, half_pixel=half_pixel)
+        out, K2, _ = resizing.resize_views(img[None], K[None], None, H2, W2, half_pixel=half_pixel)
         assert out.shape == (1, H2, W2, 3)
         u2, v2 = project(K2[0], E, X)
         if half_pixel:  # exact for OpenCV's resampling: the blob centroid
@@ -187,7 +187,7 @@ def test_resize_views_k_against_opencv(H2, W2):
 
 
 def test_scale_intrinsics_is_the_geometry_scaling_plus_the_half_pixel_shift():
-    """``layouts.scale_intrinsics`` is ``geometry.scale_intrinsics`` in K's float dtype (bit for
+    """``resizing.scale_intrinsics`` is ``geometry.scale_intrinsics`` in K's float dtype (bit for
     bit), plus ``0.5 (s - 1)`` on the principal point with ``half_pixel``, which is COLMAP's
     corner-origin scaling (``colmap.resize_intrinsics``) to rounding; the input is left as it is."""
     from ds_pmnet_jax import geometry
@@ -196,17 +196,17 @@ def test_scale_intrinsics_is_the_geometry_scaling_plus_the_half_pixel_shift():
     K = np.array([[500.3, 0.7, 319.9], [0.0, 498.1, 241.3], [0.0, 0.0, 1.0]])
     for dtype in (np.float32, np.float64):
         k = K.astype(dtype)
-        plain = layouts.scale_intrinsics(k, 536 / 640, 360 / 480)
+        plain = resizing.scale_intrinsics(k, 536 / 640, 360 / 480)
         assert plain.dtype == dtype
         np.testing.assert_array_equal(plain, geometry.scale_intrinsics(k, 536 / 640, 360 / 480, xnp=np))
-        shifted = layouts.scale_intrinsics(k, 536 / 640, 360 / 480, half_pixel=True)
+        shifted = resizing.scale_intrinsics(k, 536 / 640, 360 / 480, half_pixel=True)
         np.testing.assert_array_equal(shifted[:, :2], plain[:, :2])
         np.testing.assert_allclose(shifted[:2, 2] - plain[:2, 2], [0.5 * (536 / 640 - 1), 0.5 * (360 / 480 - 1)],
                                    rtol=0, atol=1e-4)  # float32 cx ~ 268 has ulps of 3e-5
         np.testing.assert_array_equal(k, K.astype(dtype))
-    np.testing.assert_allclose(layouts.scale_intrinsics(K, 536 / 640, 360 / 480, half_pixel=True),
+    np.testing.assert_allclose(resizing.scale_intrinsics(K, 536 / 640, 360 / 480, half_pixel=True),
                                colmap.resize_intrinsics(K, (640, 480), (536, 360)), rtol=0, atol=1e-12)
-    assert layouts.scale_intrinsics([[2, 0, 1], [0, 2, 1], [0, 0, 1]], 0.5, 0.5).dtype == np.float32
+    assert resizing.scale_intrinsics([[2, 0, 1], [0, 2, 1], [0, 0, 1]], 0.5, 0.5).dtype == np.float32
 
 
 def test_crop_helpers():
@@ -214,7 +214,7 @@ def test_crop_helpers():
     images = rng.random((2, 53, 70, 3)).astype(np.float32)
     K = np.tile(np.array([[50.0, 0.0, 35.0], [0.0, 50.0, 26.0], [0.0, 0.0, 1.0]]), (2, 1, 1))
     depth = rng.random((53, 70))
-    im2, K2, d2 = layouts.crop_to_multiple(images, K, depth, 8)
+    im2, K2, d2 = resizing.crop_to_multiple(images, K, depth, 8)
     top, left = (53 - 48) // 2, (70 - 64) // 2  # 2, 3
     np.testing.assert_array_equal(im2, images[:, top : top + 48, left : left + 64])
     np.testing.assert_array_equal(d2, depth[top : top + 48, left : left + 64])
@@ -225,9 +225,9 @@ def test_crop_helpers():
     X = np.array([0.2, 0.1, 0.3])
     np.testing.assert_allclose(project(K2[0], E, X), project(K[0], E, X) - [left, top], atol=1e-12)
     with pytest.raises(ValueError, match="cannot be cropped to a multiple of 8"):
-        layouts.crop_to_multiple(images[:, :7], K, None)
+        resizing.crop_to_multiple(images[:, :7], K, None)
     with pytest.raises(ValueError, match="outside"):
-        layouts.crop_views(images, K, None, 10, 0, 48, 64)
+        resizing.crop_views(images, K, None, 10, 0, 48, 64)
 
 
 # --------------------------------------------------------------------------------------------

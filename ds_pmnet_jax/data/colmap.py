@@ -117,7 +117,7 @@ def resize_intrinsics(K, old_size: tuple[int, int], new_size: tuple[int, int]) -
     centres at integers) it is ``c' = (c + 0.5) * s - 0.5``. (This differs from
     :func:`ds_pmnet_jax.geometry.scale_intrinsics` alone, which scales without the half-pixel
     shift, the MVSNet convention for feature pyramids; it is the map of
-    ``layouts.scale_intrinsics(K, sx, sy, half_pixel=True)``, computed here through the corner
+    ``resizing.scale_intrinsics(K, sx, sy, half_pixel=True)``, computed here through the corner
     origin, so the two agree to rounding.)
     """
     sx = new_size[0] / old_size[0]
