@@ -3,7 +3,7 @@
     python benchmarks/bench_vs_official.py --official-python /path/to/venv-with-torch/bin/python
     python benchmarks/bench_vs_official.py --official ~/PatchmatchNet --sizes 800x600 --runs 5 --json out.json
 
-Three models, each in its own process, one after the other, on the same real inputs: the
+Three models by default, each in its own process, one after the other, on the same real inputs: the
 official PatchmatchNet (paper version, commit c6d2dce, paper weights ``model_000007.ckpt``, the
 eval.sh DTU settings), our PatchmatchNet port (the same paper weights, from
 ``../shared/reference/patchmatchnet/model_000007_weights.npz``) and our DS-PMNet (the shipped

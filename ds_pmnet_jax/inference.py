@@ -42,6 +42,7 @@ import math
 import os
 import pathlib
 import time
+import warnings
 from collections.abc import Callable
 from typing import Any
 
@@ -108,6 +109,32 @@ def _ds_pmnet_forward(variables, images, K, E, depth_range, key, *, model_config
     return {k: out[k] for k in ("depth", "confidence", "uncertainty", "flow", "mixture_confidence")}
 
 
+@functools.cache
+def _xla_takes(name: str, value) -> bool:
+    """Whether this jaxlib's XLA knows the compile option ``name`` (a trivial compile with it:
+    XLA refuses an unknown name). Cached: it is a fact about the installed jaxlib."""
+    try:
+        jax.jit(lambda x: x + 1, compiler_options={name: value}).lower(np.float32(0)).compile()
+    except Exception as e:  # noqa: BLE001 - jaxlib's error type differs between versions
+        if "No such compile option" in str(e):
+            return False
+        raise
+    return True
+
+
+def known_compiler_options(options: dict) -> dict:
+    """``options`` without those this jaxlib's XLA does not know, each dropped one named in a
+    warning: a model's own options are tuning, so an older jaxlib runs the model without them."""
+    kept = {}
+    for name, value in options.items():
+        if _xla_takes(name, value):
+            kept[name] = value
+        else:
+            warnings.warn(f"this jaxlib's XLA does not know the compile option {name!r}; compiling without it",
+                          stacklevel=2)
+    return kept
+
+
 def _jit_forward(forward, compiler_options: dict):
     # compiler_options apply only to a top-level jit: a predictor called inside another jit (an
     # export, a user's own jit) must call ``Predictor.forward`` instead.
@@ -171,14 +198,18 @@ def make_predict_fn(model_config, compiler_options: dict | None = None) -> Predi
       model_config: the model.
       compiler_options: XLA compile options of the forward (``jax.jit``'s ``compiler_options``,
         e.g. ``{"xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED"}``); None: the model's
-        own, :data:`MODEL_COMPILER_OPTIONS`; ``{}``: XLA's defaults. An option this jaxlib does
-        not know fails at the first call, naming it.
+        own, :data:`MODEL_COMPILER_OPTIONS` (less any this jaxlib does not know, with a
+        warning); ``{}``: XLA's defaults. An option given here that this jaxlib does not know
+        fails at the first call, naming it.
     """
     kind = type(model_config).__name__
     if kind not in MODEL_COMPILER_OPTIONS:
         raise ValueError(f"no inference for model config type {kind}")
     jitted = {"PatchmatchNetConfig": _predict_patchmatchnet, "DSPMNetConfig": _predict_ds_pmnet}[kind]
-    options = MODEL_COMPILER_OPTIONS[kind] if compiler_options is None else dict(compiler_options)
+    if compiler_options is None:
+        options = known_compiler_options(MODEL_COMPILER_OPTIONS[kind])
+    else:
+        options = dict(compiler_options)  # the caller's: an unknown one fails at the first call
     if options != MODEL_COMPILER_OPTIONS[kind]:  # a jit of its own: the module-level one keeps its options
         jitted = _jit_forward(jitted.__wrapped__, options)
     outputs = ("depth", "confidence") if kind == "PatchmatchNetConfig" else ("depth", "confidence", "uncertainty",

@@ -381,6 +381,12 @@ def test_predictors_compile_with_their_models_options_and_compute_the_same(weigh
     np.testing.assert_array_equal(np.asarray(compiled["tuned"](*args)["depth"]), np.asarray(a["depth"]))
     with pytest.raises(Exception, match="xla_no_such_option"):
         inference.make_predict_fn(PatchmatchNetConfig(), {"xla_no_such_option": True})(*args)
+    # A model's own options that an older jaxlib does not know are dropped, named in a warning.
+    wanted = {"xla_no_such_option": True, **inference.MODEL_COMPILER_OPTIONS["PatchmatchNetConfig"]}
+    with pytest.warns(UserWarning, match="xla_no_such_option"):
+        kept = inference.known_compiler_options(wanted)
+    assert kept == inference.MODEL_COMPILER_OPTIONS["PatchmatchNetConfig"]
+
 
 @pytest.mark.slow
 def test_random_init_runs_end_to_end(scenes, tmp_path):
