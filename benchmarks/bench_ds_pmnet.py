@@ -48,8 +48,8 @@ def child(height: int, width: int, views: int, runs: int, cache_dir: str | None,
         jax.random.key(0))
     init_s = time.perf_counter() - t0
     params = sum(x.size for x in jax.tree_util.tree_leaves(variables["params"]))
-    # With the model's XLA options, as evaluate.py compiles it (inference.MODEL_COMPILER_OPTIONS).
-    options = inference.MODEL_COMPILER_OPTIONS[type(model.config).__name__]
+    # With the model's XLA options, as evaluate.py compiles it (less any this jaxlib lacks).
+    options = inference.make_predict_fn(model.config).compiler_options
     fwd = jax.jit(lambda v, i, k, e, d, key: model.apply(v, i, k, e, d, key=key)["depth"],
                   compiler_options=options or None)
     t0 = time.perf_counter()

@@ -10,7 +10,8 @@ Every measurement runs in its own process, one after the other, on one fixed bat
 config's synthetic scenes (``data.synthetic``: the step's cost does not depend on the pixels).
 ``--baseline-tree`` imports the package from another checkout (for instance ``git worktree add
 /tmp/base <commit>``), so "x times faster than before" is a ratio from one run on one CPU.
-``--variant`` runs the same tree with config overrides. The table's header names the CPU and
+``--variant`` runs the same tree with config overrides. ``--rounds N`` measures every run N
+times, alternating them, and the table gives the median with its range. The table's header names the CPU and
 its vector extensions; a measurement during which other processes used the CPU (the process's
 CPU time below ``--min-cpu-share`` of the machine's busy time) is repeated, and the count of
 discarded runs is printed.
@@ -98,7 +99,8 @@ def child(args) -> dict:
     if hasattr(runtime, "add_xla_flags"):  # as train.py does (older trees have no such setting)
         runtime.add_xla_flags(cfg.train.xla_flags)
     runtime.enable_compilation_cache(None if args.cache else "")
-    batch = _batch(cfg)
+    with np.load(args.batch) as f:  # written by the parent from this tree's data code, for every tree alike
+        batch = {k: f[k] for k in f.files}
     model = build_model(cfg.model)
     steps_per_epoch = 100
     tx = training.make_optimizer(cfg.optim, steps_per_epoch)
@@ -137,7 +139,8 @@ def child(args) -> dict:
 
 
 def run_child(tree: str, config: str, overrides: list[str], ns) -> dict:
-    cmd = [sys.executable, __file__, "--child", "--tree", tree, "--config", config, "--runs", str(ns.runs)]
+    cmd = [sys.executable, __file__, "--child", "--tree", tree, "--config", config, "--runs", str(ns.runs),
+           "--batch", ns.batch]
     cmd += ["--profile", str(ns.profile), "--profile-dir", ns.profile_dir] if ns.profile else []
     cmd += ["--cache"] if ns.cache else []
     cmd += [f"--override={o}" for o in overrides]
@@ -170,6 +173,8 @@ def main(argv=None) -> int:
                    help="another run of this tree with these overrides (comma-separated key=value)")
     p.add_argument("--baseline-tree", default="", help="a checkout to measure first, as the baseline")
     p.add_argument("--runs", type=int, default=5, help="timed steps after the first (median)")
+    p.add_argument("--rounds", type=int, default=1,
+                   help="measure every run this many times, alternating them (the table gives the median)")
     p.add_argument("--profile", type=int, default=0, help="print the N costliest XLA operations")
     p.add_argument("--profile-dir", default="/tmp/ds_pmnet_step_trace")
     p.add_argument("--cache", action="store_true", help="use the persistent compilation cache")
@@ -178,14 +183,25 @@ def main(argv=None) -> int:
     p.add_argument("--json", default="")
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--tree", default=str(ROOT), help=argparse.SUPPRESS)
+    p.add_argument("--batch", default="", help=argparse.SUPPRESS)
     ns = p.parse_args(argv)
     if ns.child:
         print(json.dumps(child(ns)))
         return 0
     # Here, not at the top: the child imports the package from the tree it measures.
+    import tempfile
+
+    import numpy as np
+
+    from ds_pmnet_jax import config as config_lib
     from ds_pmnet_jax import runtime
 
     config = str((ROOT / ns.config).resolve()) if not os.path.isabs(ns.config) else ns.config
+    # One batch for every run, made here by this tree's scene code: an older tree may render its
+    # scenes through other functions, and the comparison needs the same pixels.
+    batch = _batch(config_lib.apply_overrides(config_lib.load_config(pathlib.Path(config)), ns.override))
+    ns.batch = str(pathlib.Path(tempfile.mkdtemp(prefix="ds_pmnet_step_")) / "batch.npz")
+    np.savez(ns.batch, **batch)
     runs = []
     if ns.baseline_tree:
         runs.append((f"baseline ({ns.baseline_tree})", ns.baseline_tree, list(ns.override)))
@@ -193,19 +209,29 @@ def main(argv=None) -> int:
     for v in ns.variant:
         runs.append((f"this tree, {v}", str(ROOT), list(ns.override) + v.split(",")))
     print(f"training step, {ns.config} {' '.join(ns.override)}; CPU: {runtime.cpu_description()}")
+    # Rounds alternate the runs (A B A B ...): this VM's speed drifts by tens of percent over
+    # minutes, so a ratio is taken between medians of runs made side by side.
+    rounds: list[list[dict]] = [[] for _ in runs]
+    for round_ in range(ns.rounds):
+        for i, (label, tree, overrides) in enumerate(runs):
+            print(f"measuring {label}, round {round_ + 1} of {ns.rounds} (compiling...)", file=sys.stderr, flush=True)
+            r = run_child(tree, config, overrides, ns)
+            r["label"] = label
+            rounds[i].append(r)
     results = []
-    for label, tree, overrides in runs:
-        print(f"measuring {label} (compiling...)", file=sys.stderr, flush=True)
-        r = run_child(tree, config, overrides, ns)
-        r["label"] = label
-        results.append(r)
+    for (label, _, _), rs in zip(runs, rounds):
+        steps = [r["step_s"] for r in rs]
+        results.append(dict(rs[0], label=label, step_s=float(np.median(steps)), round_steps=steps,
+                            compile_s=float(np.median([r["compile_s"] for r in rs])),
+                            discarded=sum(r["discarded"] for r in rs), noisy=any(r.get("noisy") for r in rs)))
     base = results[0]
-    print(f"| run | compile (s) | step (s, median of {ns.runs}) | speed-up | first loss | first grad norm "
-          "| discarded |")
+    print(f"| run | compile (s) | step (s, median of {ns.runs}; of the rounds' medians) | speed-up | first loss "
+          "| first grad norm | discarded |")
     print("|---|---|---|---|---|---|---|")
     for r in results:
         noisy = " (noisy)" if r.get("noisy") else ""
-        print(f"| {r['label']} | {r['compile_s']:.1f} | {r['step_s']:.3f}{noisy} | "
+        spread = f" ({min(r['round_steps']):.3f}-{max(r['round_steps']):.3f})" if ns.rounds > 1 else ""
+        print(f"| {r['label']} | {r['compile_s']:.1f} | {r['step_s']:.3f}{spread}{noisy} | "
               f"{base['step_s'] / r['step_s']:.2f}x | {r['loss']:.6g} | {r['grad_norm']:.6g} | {r['discarded']} |")
     for r in results:
         if "profile" in r:

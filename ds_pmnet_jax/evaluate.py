@@ -463,7 +463,9 @@ def run(cfg: EvalConfig, variables, scene_dirs, out, *, progress: bool = True, l
     out.mkdir(parents=True, exist_ok=True)
     config_lib.save_json(cfg, out / "eval_config.json")
     fingerprint = results_fingerprint(cfg, variables, weights)
-    predict = inference.make_predict_fn(cfg.model)
+    # The traced forward is kept beside the persistent compilation cache (when it is on), so a
+    # later run skips tracing and lowering as the cache lets it skip compiling.
+    predict = inference.make_predict_fn(cfg.model, program_dir=runtime.program_cache_dir())
     key = jax.random.key(cfg.seed)
     rows, results, errors = [], {}, []
     for scene_dir in scene_dirs:

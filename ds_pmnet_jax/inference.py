@@ -52,7 +52,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from ds_pmnet_jax import config as config_lib
-from ds_pmnet_jax import viz
+from ds_pmnet_jax import program_cache, viz
 from ds_pmnet_jax.data import io, layouts, resizing
 from ds_pmnet_jax.data.layouts import SceneReader, ViewError
 from ds_pmnet_jax.models.ds_pmnet import DSPMNet, DSPMNetConfig
@@ -135,16 +135,33 @@ def known_compiler_options(options: dict) -> dict:
     return kept
 
 
-def _jit_forward(forward, compiler_options: dict):
-    # compiler_options apply only to a top-level jit: a predictor called inside another jit (an
-    # export, a user's own jit) must call ``Predictor.forward`` instead.
-    return jax.jit(forward, static_argnames=("model_config",), compiler_options=compiler_options or None)
+@functools.cache
+def _jit_forward(forward, options: tuple):
+    """``forward`` jitted with the config static and the compile options ``options`` (sorted
+    ``(name, value)`` pairs). Memoised, so every predictor with the same options shares one jit,
+    and JAX's own cache then compiles once per (config, input shapes) for the whole process.
+    compiler_options apply only to a top-level jit: a predictor called inside another jit (an
+    export, a user's own jit) must call ``Predictor.forward`` instead."""
+    return jax.jit(forward, static_argnames=("model_config",), compiler_options=dict(options) or None)
 
 
-# Module-level and jitted with the (hashable, frozen) config static: JAX's own cache then
-# compiles once per (config, input shapes) for the whole process.
-_predict_patchmatchnet = _jit_forward(_patchmatchnet_forward, MODEL_COMPILER_OPTIONS["PatchmatchNetConfig"])
-_predict_ds_pmnet = _jit_forward(_ds_pmnet_forward, MODEL_COMPILER_OPTIONS["DSPMNetConfig"])
+@dataclasses.dataclass(frozen=True)
+class _Model:
+    forward: Callable  # (variables, images, K, E, depth_range, key, *, model_config) -> dict
+    outputs: tuple[str, ...]  # the maps infer_scene writes
+
+
+# One entry per model config type: its forward, the maps written, and (MODEL_COMPILER_OPTIONS)
+# its XLA options.
+_MODELS = {
+    "PatchmatchNetConfig": _Model(_patchmatchnet_forward, ("depth", "confidence")),
+    "DSPMNetConfig": _Model(_ds_pmnet_forward, ("depth", "confidence", "uncertainty", "flow")),
+}
+
+
+# File key -> the stored program jitted with its options: like JAX's own jit cache, one per
+# process, so every predictor of this process that runs a program shares its executable.
+STORED_RUNS: dict[str, Callable] = {}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -163,6 +180,11 @@ class Predictor:
     :data:`MODEL_COMPILER_OPTIONS`). XLA takes compile options only at the top-level jit, so to
     use the forward inside a jit or an export of your own, wrap ``forward`` and pass
     ``compiler_options`` to that outer ``jax.jit``.
+
+    With ``program_dir`` (a folder), a call for a new input signature first looks there for
+    the forward traced and lowered before (``program_cache.load_or_export``, keyed on the model
+    config, the options, the signature, the JAX version and this package's source) and runs
+    that, so a later process skips tracing and lowering; it computes what ``fn`` computes.
     """
 
     model_config: Any
@@ -176,9 +198,28 @@ class Predictor:
     # the predictor's own record: a second predictor for the same model in one process says
     # "compiling" for a shape that jit's in-memory cache already holds (evaluate.py makes one).
     shapes_seen: set = dataclasses.field(default_factory=set, compare=False, repr=False)
+    program_dir: pathlib.Path | None = None
+    # Input signature -> the stored program's file key, for each signature this predictor ran.
+    programs: dict = dataclasses.field(default_factory=dict, compare=False, repr=False)
+    # File keys of the programs this predictor read back from program_dir (not traced here).
+    programs_loaded: set = dataclasses.field(default_factory=set, compare=False, repr=False)
 
     def __call__(self, variables, images, K, E, depth_range, key) -> dict:
-        return self.fn(variables, images, K, E, depth_range, key)
+        if self.program_dir is None or self.forward is None:
+            return self.fn(variables, images, K, E, depth_range, key)
+        args = (variables, images, K, E, depth_range, key)
+        sig = program_cache.signature(args)
+        file_key = self.programs.get(sig)
+        if file_key is None:
+            file_key = self.programs[sig] = program_cache.program_key(
+                f"inference.{type(self.model_config).__name__}",
+                {"model_config": self.model_config, "compiler_options": self.compiler_options}, args)
+        if file_key not in STORED_RUNS:
+            exported, loaded = program_cache.load_or_export(self.program_dir, file_key, self.forward, args)
+            if loaded:
+                self.programs_loaded.add(file_key)
+            STORED_RUNS[file_key] = jax.jit(exported.call, compiler_options=self.compiler_options or None)
+        return STORED_RUNS[file_key](*args)
 
     def compiles_for(self, images) -> bool:
         """Whether a call with ``images`` of this shape will compile first (and records it)."""
@@ -188,7 +229,8 @@ class Predictor:
         return new
 
 
-def make_predict_fn(model_config, compiler_options: dict | None = None) -> Predictor:
+def make_predict_fn(model_config, compiler_options: dict | None = None, *,
+                    program_dir: str | os.PathLike | None = None) -> Predictor:
     """The jitted forward of the model that ``model_config`` describes (see :class:`Predictor`).
 
     Dispatches on the config type: ``PatchmatchNetConfig`` (depth, confidence) and
@@ -201,21 +243,21 @@ def make_predict_fn(model_config, compiler_options: dict | None = None) -> Predi
         own, :data:`MODEL_COMPILER_OPTIONS` (less any this jaxlib does not know, with a
         warning); ``{}``: XLA's defaults. An option given here that this jaxlib does not know
         fails at the first call, naming it.
+      program_dir: a folder of traced programs (see :class:`Predictor`), e.g.
+        ``runtime.program_cache_dir()``; None traces in every process.
     """
     kind = type(model_config).__name__
-    if kind not in MODEL_COMPILER_OPTIONS:
+    if kind not in _MODELS:
         raise ValueError(f"no inference for model config type {kind}")
-    jitted = {"PatchmatchNetConfig": _predict_patchmatchnet, "DSPMNetConfig": _predict_ds_pmnet}[kind]
     if compiler_options is None:
         options = known_compiler_options(MODEL_COMPILER_OPTIONS[kind])
     else:
         options = dict(compiler_options)  # the caller's: an unknown one fails at the first call
-    if options != MODEL_COMPILER_OPTIONS[kind]:  # a jit of its own: the module-level one keeps its options
-        jitted = _jit_forward(jitted.__wrapped__, options)
-    outputs = ("depth", "confidence") if kind == "PatchmatchNetConfig" else ("depth", "confidence", "uncertainty",
-                                                                            "flow")
-    return Predictor(model_config, outputs, functools.partial(jitted, model_config=model_config),
-                     functools.partial(jitted.__wrapped__, model_config=model_config), options)
+    model = _MODELS[kind]
+    jitted = _jit_forward(model.forward, tuple(sorted(options.items())))
+    return Predictor(model_config, model.outputs, functools.partial(jitted, model_config=model_config),
+                     functools.partial(model.forward, model_config=model_config), options,
+                     program_dir=None if program_dir is None else pathlib.Path(program_dir))
 
 
 @functools.partial(jax.jit, static_argnames=("model_config",))

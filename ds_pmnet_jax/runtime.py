@@ -51,6 +51,13 @@ def enable_compilation_cache(cache_dir: str | os.PathLike | None = None) -> path
     return path
 
 
+def program_cache_dir() -> pathlib.Path | None:
+    """Where traced programs are kept (``program_cache``): ``programs/`` inside the persistent
+    compilation cache that :func:`enable_compilation_cache` turned on; None while it is off."""
+    cache_dir = jax.config.jax_compilation_cache_dir
+    return pathlib.Path(cache_dir) / "programs" if cache_dir else None
+
+
 def _accepted_by_xla(flag: str) -> bool:
     """Whether this jaxlib's XLA knows ``flag``: an unknown flag in ``XLA_FLAGS`` aborts the
     process, so it is tried in a child process first."""

@@ -412,7 +412,7 @@ def window_mass(prob: jax.Array, centre: jax.Array, before: int, after: int) -> 
     window = padded[:, 0:num]
     for shift in range(1, before + after + 1):
         window = window + padded[:, shift:shift + num]
-    return jnp.take_along_axis(window, centre[:, None].astype(jnp.int32), axis=1)[:, 0]
+    return jnp.take_along_axis(window, centre[:, None], axis=1)[:, 0]
 
 
 # ---------------------------------------------------------------------------------------------

@@ -39,6 +39,14 @@ CONFIG = str(REPO_ROOT / "configs" / "patchmatchnet_dtu_eval.py")
 # Thresholds for 64x80 synthetic scenes (scene units, a depth range of ~2.5 to 8): the DTU
 # preset's photo 0.8 / 3 consistent views would keep almost nothing at this size.
 OVERRIDES = ["fusion.photo_threshold=0.3", "fusion.min_consistent=1", "abs_thresholds=(0.1, 0.2)"]
+
+
+def _port_compiles() -> int:
+    """How many executables the models' forwards hold in this process: the port's jitted forward
+    (with its own options; every predictor with them shares it) and the stored programs that
+    evaluate.py runs while the compilation cache is on (inference.STORED_RUNS)."""
+    return (inference.make_predict_fn(PatchmatchNetConfig()).fn.func._cache_size()
+            + sum(run._cache_size() for run in inference.STORED_RUNS.values()))
 H, W = 64, 80
 
 
@@ -73,7 +81,7 @@ def scenes(tmp_path_factory):
 def first_run(weights, scenes, tmp_path_factory):
     """evaluate.py on both scenes (one call), as a user runs it."""
     out = tmp_path_factory.mktemp("eval")
-    compiles_before = inference._predict_patchmatchnet._cache_size()
+    compiles_before = _port_compiles()
     start = time.perf_counter()
     said = text_io.StringIO()
     with contextlib.redirect_stdout(said):
@@ -82,7 +90,7 @@ def first_run(weights, scenes, tmp_path_factory):
     seconds = time.perf_counter() - start
     print(said.getvalue())
     return {"rc": rc, "out": out, "seconds": seconds, "said": said.getvalue(),
-            "compiles": inference._predict_patchmatchnet._cache_size() - compiles_before}
+            "compiles": _port_compiles() - compiles_before}
 
 
 def _reference_maps(variables, scene_dir, view_ids, seed=0):
@@ -240,11 +248,11 @@ def test_second_run_skips_done_views_and_renders_missing_pictures(first_run, wei
 
     # Removing one depth map reruns exactly that view, with the same result (per-view key).
     (out / "good" / "depth_est" / "00000002.pfm").unlink()
-    before = inference._predict_patchmatchnet._cache_size()
+    before = _port_compiles()
     rc = evaluate.main(["--config", CONFIG, "--checkpoint", str(weights[0]), "--scene", str(scenes["good"]),
                         "--out", str(out), "--no-progress", *OVERRIDES])
     assert rc == 0 and _read_report(out, "good")["inferred"] == [2]
-    assert inference._predict_patchmatchnet._cache_size() == before  # no recompilation
+    assert _port_compiles() == before  # no recompilation
     ref = _reference_maps(weights[1], scenes["good"], [2])
     np.testing.assert_array_equal(io.read_pfm(out / "good" / "depth_est" / "00000002.pfm"), ref[2]["depth"])
 
@@ -368,6 +376,8 @@ def test_predictors_compile_with_their_models_options_and_compute_the_same(weigh
     assert defaults.compiler_options == {}
     assert inference.make_predict_fn(DSPMNetConfig()).compiler_options == inference.MODEL_COMPILER_OPTIONS[
         "DSPMNetConfig"]
+    # One jit per (forward, options): a second predictor with the same options compiles nothing new.
+    assert inference.make_predict_fn(PatchmatchNetConfig(), {}).fn.func is defaults.fn.func is not tuned.fn.func
     s = layouts.TestFolderDataset(scenes["good"], num_views=5)[0]
     args = (weights[1], s["images"][None], s["K"][None], s["E"][None], s["depth_range"][None], jax.random.key(3))
     compiled = {name: jax.jit(p.forward, compiler_options=p.compiler_options or None).lower(*args).compile()

@@ -40,7 +40,7 @@ def _constant_depth(variables, images, K, E, depth_range, key):
 @pytest.fixture
 def fake_predictor(monkeypatch):
     monkeypatch.setattr(inference, "make_predict_fn",
-                        lambda model: inference.Predictor(model, ("depth", "confidence"), _constant_depth))
+                        lambda model, **_: inference.Predictor(model, ("depth", "confidence"), _constant_depth))
 
 
 def _scene(path: pathlib.Path, seed: int):
@@ -339,7 +339,7 @@ def test_outputs_made_otherwise_stop_a_rerun_before_anything_runs_and_overwrite_
 
     # --overwrite computes every view again with the new settings and records them.
     monkeypatch.setattr(inference, "make_predict_fn",
-                        lambda model: inference.Predictor(model, ("depth", "confidence"), _constant_depth))
+                        lambda model, **_: inference.Predictor(model, ("depth", "confidence"), _constant_depth))
     assert evaluate.main(args + ["--num-views", "2", "--overwrite"]) == 0
     record = json.loads((out / "scene_a" / "made_by" / "00000000.json").read_text())
     assert record["settings"]["num_views"] == 2 and len(record["view_ids"]) == 2

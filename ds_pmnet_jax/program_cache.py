@@ -1,0 +1,81 @@
+"""Traced programs kept on disk: a model's forward for one input signature as a serialized
+``jax.export`` artifact, so a later process skips Python tracing and lowering, and, with JAX's
+persistent compilation cache beside it, XLA's compilation too.
+
+An artifact is found by a key over everything that decides the program: a name for the
+function, its static arguments (the model config and the XLA options), the arguments' tree,
+shapes and dtypes, the JAX and jaxlib versions, the backend, and a digest of this package's
+Python source. Any edit to the package's code, a new JAX, or another config gives another key,
+so a stored program never stands in for a changed one. A file that cannot be read back (a
+killed write, a damaged disk) is traced again and replaced, with a warning that names it.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import os
+import pathlib
+import tempfile
+import warnings
+from collections.abc import Callable, Sequence
+
+import jax
+import jaxlib
+import numpy as np
+
+PACKAGE_DIR = pathlib.Path(__file__).resolve().parent
+
+
+@functools.cache
+def source_digest(package_dir: pathlib.Path = PACKAGE_DIR) -> str:
+    """SHA-256 over the relative paths and bytes of every ``*.py`` file under ``package_dir``."""
+    h = hashlib.sha256()
+    for path in sorted(package_dir.rglob("*.py")):
+        h.update(str(path.relative_to(package_dir)).encode() + b"\0" + path.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
+def signature(args: Sequence) -> str:
+    """The arguments' tree structure with each leaf's shape and dtype (PRNG keys by their key
+    type), as text: what a traced program is specialised to."""
+    leaves, treedef = jax.tree_util.tree_flatten(tuple(args))
+    return json.dumps([str(treedef), [[list(np.shape(x)), str(x.dtype)] for x in leaves]])
+
+
+def program_key(name: str, static: dict, args: Sequence) -> str:
+    """The file key of ``name`` traced with ``static`` settings for ``args`` (module doc)."""
+    parts = {"name": name, "static": {k: repr(v) for k, v in sorted(static.items())}, "signature": signature(args),
+             "jax": jax.__version__, "jaxlib": jaxlib.__version__, "backend": jax.default_backend(),
+             "source": source_digest()}
+    return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:40]
+
+
+def load_or_export(folder: str | os.PathLike, key: str, fn: Callable, args: Sequence) -> tuple[jax.export.Exported,
+                                                                                             bool]:
+    """The program ``fn(*args)`` stored under ``key`` in ``folder``: read back when it is
+    there, else traced, exported and written (atomically: a temporary file renamed).
+
+    Returns ``(exported, loaded)``; ``loaded`` is False when the function was traced now.
+    """
+    folder = pathlib.Path(folder)
+    path = folder / f"{key}.jaxexport"
+    if path.is_file():
+        try:
+            return jax.export.deserialize(bytearray(path.read_bytes())), True
+        except Exception as e:  # noqa: BLE001 - any damage means: trace it again
+            warnings.warn(f"{path}: a stored program that cannot be read back ({type(e).__name__}: {e}); "
+                          "tracing the function again and replacing it", stacklevel=2)
+    exported = jax.export.export(jax.jit(fn))(*args)
+    folder.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{key}.", suffix=".partial")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(exported.serialize())
+        os.chmod(tmp, 0o644)  # mkstemp's 0600 would keep a shared cache from other users
+        os.replace(tmp, path)
+    except BaseException:
+        pathlib.Path(tmp).unlink(missing_ok=True)
+        raise
+    return exported, False

@@ -1,0 +1,109 @@
+"""Traced programs kept on disk (ds_pmnet_jax.program_cache) and the predictor that runs them."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+from ds_pmnet_jax import inference, program_cache
+from ds_pmnet_jax.models.inputs import placeholder_inputs
+from ds_pmnet_jax.models.patchmatchnet import PatchmatchNetConfig
+
+
+def test_source_digest_follows_every_python_file_and_nothing_else(tmp_path):
+    pkg = tmp_path / "pkg"
+    (pkg / "sub").mkdir(parents=True)
+    (pkg / "a.py").write_text("x = 1\n")
+    (pkg / "sub" / "b.py").write_text("y = 2\n")
+    digest = program_cache.source_digest.__wrapped__  # uncached: the files change under it
+    before = digest(pkg)
+    (pkg / "notes.txt").write_text("not code")
+    assert digest(pkg) == before
+    (pkg / "sub" / "b.py").write_text("y = 3\n")
+    changed = digest(pkg)
+    assert changed != before
+    (pkg / "c.py").write_text("")
+    assert digest(pkg) != changed
+    # A file moved to another folder is another package.
+    (pkg / "c.py").unlink()
+    (pkg / "sub" / "b.py").rename(pkg / "b.py")
+    assert digest(pkg) != changed
+
+
+def test_program_key_follows_shapes_settings_and_source(monkeypatch):
+    args = (np.zeros((1, 3, 8, 8, 3), np.float32), jax.random.key(0))
+    key = program_cache.program_key("f", {"config": 1}, args)
+    assert key == program_cache.program_key("f", {"config": 1}, (np.ones((1, 3, 8, 8, 3), np.float32),
+                                                                   jax.random.key(5)))  # values do not count
+    others = [program_cache.program_key("g", {"config": 1}, args),
+              program_cache.program_key("f", {"config": 2}, args),
+              program_cache.program_key("f", {"config": 1}, (np.zeros((1, 3, 8, 16, 3), np.float32), args[1])),
+              program_cache.program_key("f", {"config": 1}, (args[0].astype(np.float16), args[1])),
+              program_cache.program_key("f", {"config": 1}, (args[0], np.zeros(2, np.uint32)))]
+    monkeypatch.setattr(program_cache, "source_digest", lambda: "an edited package")
+    others.append(program_cache.program_key("f", {"config": 1}, args))
+    assert len({key, *others}) == len(others) + 1
+
+
+@pytest.fixture(scope="module")
+def port():
+    """The PatchmatchNet port, random weights, on a small 3-view input."""
+    cfg = PatchmatchNetConfig()
+    variables = inference.init_variables(cfg, jax.random.key(0))
+    images, K, E, depth_range = placeholder_inputs(1, 3, 64, 80)
+    images = np.random.default_rng(0).uniform(size=images.shape).astype(np.float32)
+    args = (variables, images, K, E, depth_range, jax.random.key(7))
+    return cfg, args, inference.make_predict_fn(cfg)(*args)
+
+
+def _assert_same(a: dict, b: dict):
+    assert a.keys() == b.keys()
+    for k in a:
+        np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]), err_msg=k)
+
+
+def test_stored_program_computes_the_forward_and_is_read_back_not_traced(port, tmp_path, monkeypatch):
+    cfg, args, direct = port
+    monkeypatch.setattr(inference, "STORED_RUNS", {})
+    first = inference.make_predict_fn(cfg, program_dir=tmp_path)
+    _assert_same(first(*args), direct)
+    files = list(tmp_path.glob("*.jaxexport"))
+    assert len(files) == 1 and not first.programs_loaded
+    assert not list(tmp_path.glob("*.partial"))
+
+    # A new process: nothing in memory, and a forward that must not be traced again.
+    monkeypatch.setattr(inference, "STORED_RUNS", {})
+
+    def no_tracing(*_):
+        raise AssertionError("the stored program was traced again")
+
+    second = dataclasses.replace(inference.make_predict_fn(cfg, program_dir=tmp_path), forward=no_tracing)
+    _assert_same(second(*args), direct)
+    assert second.programs_loaded == {files[0].stem}
+
+    # Another input shape is another program.
+    variables, images, K, E, depth_range, key = args
+    small = (variables, images[:, :, :32, :40], K, E, depth_range, key)
+    first(*small)
+    assert len(list(tmp_path.glob("*.jaxexport"))) == 2
+
+
+def test_damaged_program_is_traced_again_and_replaced(port, tmp_path, monkeypatch):
+    cfg, args, direct = port
+    monkeypatch.setattr(inference, "STORED_RUNS", {})
+    inference.make_predict_fn(cfg, program_dir=tmp_path)(*args)
+    (path,) = tmp_path.glob("*.jaxexport")
+    good = path.read_bytes()
+    path.write_bytes(good[: len(good) // 2])  # a write cut short
+    monkeypatch.setattr(inference, "STORED_RUNS", {})
+    again = inference.make_predict_fn(cfg, program_dir=tmp_path)
+    with pytest.warns(UserWarning, match=str(path.name)):
+        out = again(*args)
+    _assert_same(out, direct)
+    assert not again.programs_loaded
+    # Replaced by the program traced again, whole: a new process reads it back.
+    jax.export.deserialize(bytearray(path.read_bytes()))
+    assert path.stat().st_size == len(good)
