@@ -8,7 +8,7 @@ import jax
 import numpy as np
 import pytest
 
-from ds_pmnet_jax import inference, program_cache
+from ds_pmnet_jax import inference, program_cache, runtime
 from ds_pmnet_jax.models.inputs import placeholder_inputs
 from ds_pmnet_jax.models.patchmatchnet import PatchmatchNetConfig
 
@@ -50,10 +50,13 @@ def test_program_key_follows_shapes_settings_and_source(monkeypatch):
 
 @pytest.fixture(scope="module")
 def port():
-    """The PatchmatchNet port, random weights, on a small 3-view input."""
+    """The PatchmatchNet port, random weights, on a small 3-view input. With the session's
+    persistent compilation cache on, as evaluate.py has it: each "new process" below compiles
+    the same program again, which the cache makes quick."""
+    runtime.enable_compilation_cache()
     cfg = PatchmatchNetConfig()
     variables = inference.init_variables(cfg, jax.random.key(0))
-    images, K, E, depth_range = placeholder_inputs(1, 3, 64, 80)
+    images, K, E, depth_range = placeholder_inputs(1, 3, 32, 40)
     images = np.random.default_rng(0).uniform(size=images.shape).astype(np.float32)
     args = (variables, images, K, E, depth_range, jax.random.key(7))
     return cfg, args, inference.make_predict_fn(cfg)(*args)
@@ -86,7 +89,7 @@ def test_stored_program_computes_the_forward_and_is_read_back_not_traced(port, t
 
     # Another input shape is another program.
     variables, images, K, E, depth_range, key = args
-    small = (variables, images[:, :, :32, :40], K, E, depth_range, key)
+    small = (variables, images[:, :, :16, :24], K, E, depth_range, key)
     first(*small)
     assert len(list(tmp_path.glob("*.jaxexport"))) == 2
 
