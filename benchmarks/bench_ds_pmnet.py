@@ -23,6 +23,21 @@ import time
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
+def synthetic_inputs(height: int, width: int, views: int) -> tuple:
+    """Random images on a synthetic camera rig, batch 1: ``images [1, V, H, W, 3]`` float32 in
+    [0, 1] (seed 0), ``K [1, V, 3, 3]`` (focal 0.8 W, centred), ``E [1, V, 4, 4]`` (identity
+    rotations, baselines -0.1..0.1 along x) and ``depth_range [1, 2]`` = (2, 6), all numpy. A
+    forward's time does not depend on the pixels, so the speed benchmarks share these."""
+    import numpy as np
+
+    images = np.random.default_rng(0).uniform(size=(1, views, height, width, 3)).astype(np.float32)
+    f = 0.8 * width
+    K = np.tile(np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]], np.float32), (1, views, 1, 1))
+    E = np.tile(np.eye(4, dtype=np.float32), (1, views, 1, 1))
+    E[0, :, 0, 3] = np.linspace(-0.1, 0.1, views)  # small baselines along x
+    return images, K, E, np.array([[2.0, 6.0]], np.float32)
+
+
 def child(height: int, width: int, views: int, runs: int, cache_dir: str | None, model_name: str = "ds_pmnet") -> dict:
     import jax
     import jax.numpy as jnp
@@ -33,15 +48,7 @@ def child(height: int, width: int, views: int, runs: int, cache_dir: str | None,
     from ds_pmnet_jax.models.patchmatchnet import PatchmatchNet, PatchmatchNetConfig
 
     runtime.enable_compilation_cache(cache_dir)
-    rng = np.random.default_rng(0)
-    images = jnp.asarray(rng.uniform(size=(1, views, height, width, 3)), jnp.float32)
-    f = 0.8 * width
-    K = np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]], np.float32)
-    E = np.tile(np.eye(4, dtype=np.float32), (views, 1, 1))
-    E[:, 0, 3] = np.linspace(-0.1, 0.1, views)  # small baselines along x
-    Ks = jnp.asarray(np.tile(K, (1, views, 1, 1)))
-    Es = jnp.asarray(E[None])
-    dr = jnp.asarray([[2.0, 6.0]], jnp.float32)
+    images, Ks, Es, dr = (jnp.asarray(x) for x in synthetic_inputs(height, width, views))
     model = DSPMNet(DSPMNetConfig()) if model_name == "ds_pmnet" else PatchmatchNet(PatchmatchNetConfig())
     t0 = time.perf_counter()
     variables = jax.jit(lambda k: model.init({"params": k}, images[:, :, :64, :64], Ks, Es, dr, key=jax.random.key(1)))(

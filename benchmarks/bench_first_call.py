@@ -28,6 +28,8 @@ import sys
 import tempfile
 import time
 
+import bench_ds_pmnet  # stdlib-only at import: the synthetic rig the speed benchmarks share
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
@@ -42,14 +44,7 @@ def child(model_name: str, height: int, width: int, views: int, runs: int, cache
     import_s = time.perf_counter() - t_start
     name = "pretrained:ds_pmnet" if model_name == "ds_pmnet" else "pretrained:patchmatchnet"
     variables, config = checkpoints.load_variables(checkpoints.resolve(name))
-    rng = np.random.default_rng(0)
-    images = rng.uniform(size=(1, views, height, width, 3)).astype(np.float32)
-    f = 0.8 * width
-    K = np.tile(np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]], np.float32), (1, views, 1, 1))
-    E = np.tile(np.eye(4, dtype=np.float32), (1, views, 1, 1))
-    E[0, :, 0, 3] = np.linspace(-0.1, 0.1, views)  # small baselines along x
-    depth_range = np.array([[2.0, 6.0]], np.float32)
-    args = (variables, images, K, E, depth_range, jax.random.key(0))
+    args = (variables, *bench_ds_pmnet.synthetic_inputs(height, width, views), jax.random.key(0))
     predict = inference.make_predict_fn(config, program_dir=runtime.program_cache_dir() if programs else None)
     t0 = time.perf_counter()
     jax.block_until_ready(predict(*args))

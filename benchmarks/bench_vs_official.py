@@ -9,7 +9,9 @@ eval.sh DTU settings), our PatchmatchNet port (the same paper weights, from
 ``../shared/reference/patchmatchnet/model_000007_weights.npz``) and our DS-PMNet (the shipped
 ``pretrained:ds_pmnet`` weights; its speed does not depend on them). Ours compile with each
 model's XLA options, as ``evaluate.py`` does (``inference.MODEL_COMPILER_OPTIONS``); ``--models``
-``patchmatchnet_xla_defaults`` and ``ds_pmnet_xla_defaults`` add rows with XLA's defaults.
+``patchmatchnet_xla_defaults`` and ``ds_pmnet_xla_defaults`` add rows with XLA's defaults, and
+``patchmatchnet_keep_freed_memory`` one that skips ``runtime.release_freed_memory()`` after the
+compile (which ``inference.Predictor`` calls before a first run).
 
 Inputs: DTU scan24 (``../shared/data/dtu_scan24``), reference view 0 with sources 1, 10, 9, 12,
 batch 1, as our :class:`SceneReader` reads them: the 800x600 JPEGs as they are, resized with
@@ -55,11 +57,13 @@ import bench_train_step
 ROOT = bench_patchmatchnet.REPO_ROOT
 REFERENCE = bench_patchmatchnet.SHARED / "reference" / "patchmatchnet"
 DEFAULT_OFFICIAL = REFERENCE / "official_code_c6d2dce"
-MODELS = ("official", "patchmatchnet", "ds_pmnet", "patchmatchnet_xla_defaults", "ds_pmnet_xla_defaults")
+MODELS = ("official", "patchmatchnet", "ds_pmnet", "patchmatchnet_xla_defaults", "ds_pmnet_xla_defaults",
+          "patchmatchnet_keep_freed_memory")
 LABELS = {"official": "official PatchmatchNet (torch)", "patchmatchnet": "our PatchmatchNet port (JAX)",
           "ds_pmnet": "our DS-PMNet (JAX)",
           "patchmatchnet_xla_defaults": "our PatchmatchNet port (JAX), XLA's default options",
-          "ds_pmnet_xla_defaults": "our DS-PMNet (JAX), XLA's default options"}
+          "ds_pmnet_xla_defaults": "our DS-PMNet (JAX), XLA's default options",
+          "patchmatchnet_keep_freed_memory": "our PatchmatchNet port (JAX), the compiler's freed memory kept"}
 # eval.sh's DTU settings, listed stage 1, 2, 3 as the official code takes them.
 EVAL_SH_DTU = {"patchmatch_interval_scale": [0.005, 0.0125, 0.025], "propagation_range": [6, 4, 2],
                "patchmatch_iteration": [1, 2, 2], "patchmatch_num_sample": [8, 8, 16],
@@ -164,7 +168,7 @@ def ours_child(ns) -> dict:
     import jax
     import numpy as np
 
-    from ds_pmnet_jax import checkpoints, inference
+    from ds_pmnet_jax import checkpoints, inference, runtime
     from ds_pmnet_jax.models.patchmatchnet import PatchmatchNetConfig, params_from_state_dict
 
     import_s = time.perf_counter() - t0
@@ -184,6 +188,8 @@ def ours_child(ns) -> dict:
     predict = inference.make_predict_fn(model_config, {} if ns.child.endswith("_xla_defaults") else None)
     forward = jax.jit(predict.forward, compiler_options=predict.compiler_options or None)
     compiled = forward.lower(variables, *args).compile()
+    if not ns.child.endswith("_keep_freed_memory"):
+        runtime.release_freed_memory()  # as inference.Predictor does between a compile and the first run
     t2 = time.perf_counter()
     jax.block_until_ready(compiled(variables, *args))
     t3 = time.perf_counter()

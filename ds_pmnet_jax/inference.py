@@ -52,7 +52,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from ds_pmnet_jax import config as config_lib
-from ds_pmnet_jax import program_cache, viz
+from ds_pmnet_jax import program_cache, runtime, viz
 from ds_pmnet_jax.data import io, layouts, resizing
 from ds_pmnet_jax.data.layouts import SceneReader, ViewError
 from ds_pmnet_jax.models.ds_pmnet import DSPMNet, DSPMNetConfig
@@ -80,20 +80,6 @@ __all__ = [
 # ---------------------------------------------------------------------------------------------
 # Model dispatch
 # ---------------------------------------------------------------------------------------------
-
-
-# XLA:CPU compile options of each model's forward (``jax.jit(compiler_options=...)``, so they
-# apply to that function alone, not to the process). They differ by model because the two
-# forwards are different work: the port's is elementwise and gather work on full cost volumes,
-# which YNNPACK's fusions run slowly and which the concurrency-optimised scheduler keeps live
-# several volumes at a time; DS-PMNet's forward was laid out (one view at a time, row windows)
-# under XLA's defaults, and the memory-minimising scheduler gives it more temporaries, not fewer.
-# benchmarks/bench_vs_official.py measures both settings (its ``*_xla_defaults`` models).
-MODEL_COMPILER_OPTIONS = {
-    "PatchmatchNetConfig": {"xla_cpu_experimental_ynn_fusion_type": "",
-                            "xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED"},
-    "DSPMNetConfig": {},
-}
 
 
 def _patchmatchnet_forward(variables, images, K, E, depth_range, key, *, model_config):
@@ -149,14 +135,24 @@ def _jit_forward(forward, options: tuple):
 class _Model:
     forward: Callable  # (variables, images, K, E, depth_range, key, *, model_config) -> dict
     outputs: tuple[str, ...]  # the maps infer_scene writes
+    compiler_options: dict  # XLA:CPU options of the forward (jax.jit's compiler_options)
 
 
-# One entry per model config type: its forward, the maps written, and (MODEL_COMPILER_OPTIONS)
-# its XLA options.
+# One entry per model config type. The XLA options differ by model because the two forwards are
+# different work: the port's is elementwise and gather work on full cost volumes, which
+# YNNPACK's fusions run slowly and which the concurrency-optimised scheduler keeps live several
+# volumes at a time; DS-PMNet's forward was laid out (one view at a time, row windows) under
+# XLA's defaults, and the memory-minimising scheduler gives it more temporaries, not fewer.
+# benchmarks/bench_vs_official.py measures both settings (its ``*_xla_defaults`` models).
 _MODELS = {
-    "PatchmatchNetConfig": _Model(_patchmatchnet_forward, ("depth", "confidence")),
-    "DSPMNetConfig": _Model(_ds_pmnet_forward, ("depth", "confidence", "uncertainty", "flow")),
+    "PatchmatchNetConfig": _Model(_patchmatchnet_forward, ("depth", "confidence"),
+                                  {"xla_cpu_experimental_ynn_fusion_type": "",
+                                   "xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED"}),
+    "DSPMNetConfig": _Model(_ds_pmnet_forward, ("depth", "confidence", "uncertainty", "flow"), {}),
 }
+# Each model's own XLA options, by config type name (a view of _MODELS; compile options apply
+# to the jitted forward alone, not to the process).
+MODEL_COMPILER_OPTIONS = {kind: model.compiler_options for kind, model in _MODELS.items()}
 
 
 # File key -> the stored program jitted with its options: like JAX's own jit cache, one per
@@ -185,6 +181,10 @@ class Predictor:
     the forward traced and lowered before (``program_cache.load_or_export``, keyed on the model
     config, the options, the signature, the JAX version and this package's source) and runs
     that, so a later process skips tracing and lowering; it computes what ``fn`` computes.
+
+    The first call for an input signature compiles before it runs, and hands the memory the
+    compiler freed back to the OS (:func:`runtime.release_freed_memory`), so the process's peak
+    is the larger of the compile's and the forward's, not their sum.
     """
 
     model_config: Any
@@ -199,27 +199,42 @@ class Predictor:
     # "compiling" for a shape that jit's in-memory cache already holds (evaluate.py makes one).
     shapes_seen: set = dataclasses.field(default_factory=set, compare=False, repr=False)
     program_dir: pathlib.Path | None = None
-    # Input signature -> the stored program's file key, for each signature this predictor ran.
-    programs: dict = dataclasses.field(default_factory=dict, compare=False, repr=False)
+    # Input signature -> the compiled program this predictor runs for it (fn, or a stored one).
+    runs: dict = dataclasses.field(default_factory=dict, compare=False, repr=False)
     # File keys of the programs this predictor read back from program_dir (not traced here).
     programs_loaded: set = dataclasses.field(default_factory=set, compare=False, repr=False)
 
     def __call__(self, variables, images, K, E, depth_range, key) -> dict:
-        if self.program_dir is None or self.forward is None:
-            return self.fn(variables, images, K, E, depth_range, key)
         args = (variables, images, K, E, depth_range, key)
-        sig = program_cache.signature(args)
-        file_key = self.programs.get(sig)
-        if file_key is None:
-            file_key = self.programs[sig] = program_cache.program_key(
+        leaves, treedef = jax.tree_util.tree_flatten(args)
+        sig = (treedef, tuple((np.shape(x), x.dtype) for x in leaves))
+        run = self.runs.get(sig)
+        if run is None:
+            run = self.runs[sig] = self._compiled(args)
+        return run(*args)
+
+    def _compiled(self, args) -> Callable:
+        """The program for ``args``' signature, compiled (``fn``, or with ``program_dir`` the
+        stored program), with the compiler's freed memory handed back before it first runs."""
+        if self.program_dir is None or self.forward is None:
+            run = self.fn
+        else:
+            file_key = program_cache.program_key(
                 f"inference.{type(self.model_config).__name__}",
                 {"model_config": self.model_config, "compiler_options": self.compiler_options}, args)
-        if file_key not in STORED_RUNS:
-            exported, loaded = program_cache.load_or_export(self.program_dir, file_key, self.forward, args)
-            if loaded:
-                self.programs_loaded.add(file_key)
-            STORED_RUNS[file_key] = jax.jit(exported.call, compiler_options=self.compiler_options or None)
-        return STORED_RUNS[file_key](*args)
+            if file_key not in STORED_RUNS:
+                exported, loaded = program_cache.load_or_export(self.program_dir, file_key, self.forward, args)
+                if loaded:
+                    self.programs_loaded.add(file_key)
+                STORED_RUNS[file_key] = jax.jit(exported.call, compiler_options=self.compiler_options or None)
+            run = STORED_RUNS[file_key]
+        # Compiled ahead through the same jit, so the call below finds this executable in JAX's
+        # caches; a test's stand-in (a plain function) has nothing to compile.
+        jitted, kwargs = (run.func, run.keywords) if isinstance(run, functools.partial) else (run, {})
+        if hasattr(jitted, "lower"):
+            jitted.lower(*args, **kwargs).compile()
+            runtime.release_freed_memory()
+        return run
 
     def compiles_for(self, images) -> bool:
         """Whether a call with ``images`` of this shape will compile first (and records it)."""
@@ -250,7 +265,7 @@ def make_predict_fn(model_config, compiler_options: dict | None = None, *,
     if kind not in _MODELS:
         raise ValueError(f"no inference for model config type {kind}")
     if compiler_options is None:
-        options = known_compiler_options(MODEL_COMPILER_OPTIONS[kind])
+        options = known_compiler_options(_MODELS[kind].compiler_options)
     else:
         options = dict(compiler_options)  # the caller's: an unknown one fails at the first call
     model = _MODELS[kind]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ctypes
 import os
 import pathlib
 import subprocess
@@ -56,6 +57,24 @@ def program_cache_dir() -> pathlib.Path | None:
     compilation cache that :func:`enable_compilation_cache` turned on; None while it is off."""
     cache_dir = jax.config.jax_compilation_cache_dir
     return pathlib.Path(cache_dir) / "programs" if cache_dir else None
+
+
+def release_freed_memory() -> bool:
+    """Hand the heap memory this process has freed back to the OS (glibc's ``malloc_trim(0)``).
+
+    XLA's compiler frees most of what it allocates when a compile ends, but glibc keeps freed
+    pages in its arenas, so the process would stay resident at its compile peak while the
+    compiled forward then allocates its buffers beside it. Called between a compile and the
+    first run (``inference.Predictor``). Returns False where the C library has no
+    ``malloc_trim`` (not glibc), where it does nothing.
+    """
+    try:
+        trim = ctypes.CDLL(None).malloc_trim
+    except (OSError, AttributeError):
+        return False
+    trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
+    trim(0)
+    return True
 
 
 def _accepted_by_xla(flag: str) -> bool:

@@ -110,3 +110,30 @@ def test_damaged_program_is_traced_again_and_replaced(port, tmp_path, monkeypatc
     # Replaced by the program traced again, whole: a new process reads it back.
     jax.export.deserialize(bytearray(path.read_bytes()))
     assert path.stat().st_size == len(good)
+
+
+def test_a_new_signature_is_compiled_then_the_freed_memory_released_then_run(port, monkeypatch):
+    """The first call for an input signature compiles (or loads from the persistent cache), hands
+    the compiler's freed memory back, and runs the executable it compiled: nothing compiles after
+    the release, and a second call neither compiles nor releases."""
+    cfg, args, _ = port
+    variables, images, K, E, depth_range, key = args
+    args = (variables, images[:, :, :24, :32], K, E, depth_range, key)  # a shape no other test compiles
+    order = []
+
+    def on_event(name, *_, **__):
+        if name in ("/jax/core/compile/backend_compile_duration", "/jax/compilation_cache/cache_retrieval_time_sec"):
+            order.append("compile")
+
+    monkeypatch.setattr(runtime, "release_freed_memory", lambda: order.append("release") or True)
+    jax.monitoring.register_event_duration_secs_listener(on_event)
+    try:
+        predict = inference.make_predict_fn(cfg)
+        first = predict(*args)
+        assert order and set(order[:-1]) == {"compile"} and order[-1] == "release", order
+        second = predict(*args)
+        assert order[-1] == "release" and order.count("release") == 1, order
+    finally:
+        jax.monitoring.unregister_event_duration_listener(on_event)
+    assert first["depth"].shape == (1, 24, 32) and np.isfinite(np.asarray(first["depth"])).all()
+    _assert_same(first, second)

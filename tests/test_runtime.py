@@ -80,3 +80,36 @@ def test_cpu_description_names_the_model_and_the_vector_extensions(tmp_path):
     assert runtime.cpu_description(info) == f"AMD EPYC 7B13 (avx2, fma), {os.cpu_count()} cores"
     info.write_text("model name\t: Intel Xeon\nflags\t: avx512f avx512_vnni avx2 fma\n")
     assert runtime.cpu_description(info).startswith("Intel Xeon (avx512f, avx512_vnni, avx2, fma)")
+
+
+RELEASE_PROBE = """
+import ctypes, json
+from ds_pmnet_jax import runtime
+
+def rss_mib():
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith("VmRSS")) / 1024
+
+libc = ctypes.CDLL(None)
+libc.malloc.restype, libc.malloc.argtypes = ctypes.c_void_p, [ctypes.c_size_t]
+libc.free.argtypes = [ctypes.c_void_p]
+start = rss_mib()
+blocks = [libc.malloc(64 * 1024) for _ in range(4096)]  # 256 MiB of heap chunks, below mmap's threshold
+for b in blocks:
+    ctypes.memset(b, 1, 64 * 1024)
+fence = libc.malloc(64 * 1024)  # live above them, so free() cannot shrink the heap by itself
+for b in blocks:
+    libc.free(b)
+held = rss_mib()
+released = runtime.release_freed_memory()
+print(json.dumps({"start": start, "held": held, "after": rss_mib(), "released": released}))
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc_trim and /proc are Linux's")
+def test_release_freed_memory_hands_freed_heap_pages_back_to_the_os():
+    out = subprocess.run([sys.executable, "-c", RELEASE_PROBE], capture_output=True, text=True, check=True)
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    assert got["released"]
+    assert got["held"] - got["start"] > 200, got  # freed, but still resident
+    assert got["held"] - got["after"] > 200, got  # handed back

@@ -364,10 +364,12 @@ def test_sort_hypotheses_values_and_gradient_match_sort(num):
     t = rng.uniform(size=(2, num, 5, 6)).astype(np.float32)
     t[0, :2] = 1.0  # ties (the clamp at d_min makes them) sort to equal values
     np.testing.assert_array_equal(np.asarray(jax.jit(s.sort_hypotheses)(t)), np.sort(t, axis=1))
-    # With ties, the cotangents go where jnp.sort's stable sort sends them.
+    # With ties, the cotangents go where a stable sort sends them (numpy's stable argsort), so
+    # the tied inputs' cotangents are not mixed.
     w = rng.normal(size=t.shape).astype(np.float32)
-    np.testing.assert_array_equal(np.asarray(jax.grad(lambda x: jnp.sum(w * s.sort_hypotheses(x)))(t)),
-                                  np.asarray(jax.grad(lambda x: jnp.sum(w * jnp.sort(x, axis=1)))(t)))
+    expected = np.empty_like(t)
+    np.put_along_axis(expected, np.argsort(t, axis=1, kind="stable"), w, axis=1)
+    np.testing.assert_array_equal(np.asarray(jax.grad(lambda x: jnp.sum(w * s.sort_hypotheses(x)))(t)), expected)
     # With distinct values, each output place passes its cotangent to the input that lands there.
     t = np.argsort(rng.uniform(size=(2, num, 5, 6)), axis=1).astype(np.float32) / num
     w = rng.normal(size=t.shape).astype(np.float32)
