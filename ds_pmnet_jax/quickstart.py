@@ -26,7 +26,7 @@ import time
 import jax
 import numpy as np
 
-from ds_pmnet_jax import checkpoints, geometry, inference, metrics, viz
+from ds_pmnet_jax import checkpoints, geometry, inference, metrics, runtime, viz
 from ds_pmnet_jax.data import io, synthetic
 
 METRIC_ARGS = dict(rel_thresholds=(0.01, 0.05), delta_thresholds=(1.25,))
@@ -40,8 +40,12 @@ def _row(name: str, m: dict) -> str:
             f"{m['rel<0.01']:.1f} |")
 
 
-def run(checkpoint: str = "pretrained:ds_pmnet", seed: int = 0, out_dir=None, *, log=print) -> dict:
+def run(checkpoint: str = "pretrained:ds_pmnet", seed: int = 0, out_dir=None, *, log=print,
+        program_dir=None) -> dict:
     """Render scene ``seed``, run the model of ``checkpoint`` on it, print and return the metrics.
+
+    ``program_dir``: where the traced forward is kept for the next run
+    (``inference.make_predict_fn``; ``main`` passes ``runtime.program_cache_dir()``).
 
     Returns ``{"model": metrics, "prior": metrics, "depth": [H, W], "gt": [H, W]}`` (metrics
     of ``metrics.depth_metrics``; depths in the scene's units).
@@ -53,9 +57,9 @@ def run(checkpoint: str = "pretrained:ds_pmnet", seed: int = 0, out_dir=None, *,
     log(f"scene {seed}: {SCENE['width']}x{SCENE['height']}, reference 0 with sources {list(sample['view_ids'][1:])}, "
         f"depth range {dmin:.3f}-{dmax:.3f} ({time.perf_counter() - t0:.1f} s)")
     variables, model_config = checkpoints.load_variables(checkpoints.resolve(checkpoint))
-    predict = inference.make_predict_fn(model_config)
+    predict = inference.make_predict_fn(model_config, program_dir=program_dir)
     batch = [sample[k][None] for k in ("images", "K", "E", "depth_range")]
-    log(f"{checkpoint} ({type(model_config).__name__}): compiling and running...")
+    log(f"{checkpoint} ({type(model_config).__name__}): compiling (or reading a compiled program back) and running...")
     t1 = time.perf_counter()
     out = predict(variables, *batch, jax.random.key(seed))
     depth = np.asarray(jax.block_until_ready(out["depth"])[0], np.float64)
@@ -89,9 +93,14 @@ def main(argv=None) -> int:
                              f"({', '.join(checkpoints.pretrained_names())})")
     parser.add_argument("--seed", type=int, default=0, help="the scene (and the initialisation key)")
     parser.add_argument("--out", default="outputs/quickstart", help="output folder (default: outputs/quickstart)")
+    parser.add_argument("--compilation-cache", default=None, metavar="DIR",
+                        help="the persistent compilation cache, with the traced forward beside it, so a second run "
+                             "skips most compiling (default: $DS_PMNET_CACHE_DIR or "
+                             "~/.cache/ds_pmnet_jax/jax_compilation_cache; '' turns it off)")
     args = parser.parse_args(argv)
+    runtime.enable_compilation_cache(args.compilation_cache)
     try:
-        run(args.checkpoint, args.seed, args.out)
+        run(args.checkpoint, args.seed, args.out, program_dir=runtime.program_cache_dir())
     except (ValueError, FileNotFoundError) as e:
         parser.exit(2, f"{parser.prog}: error: {e}\n")
     return 0

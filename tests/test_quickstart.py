@@ -13,7 +13,9 @@ from ds_pmnet_jax.data import io
 
 def test_quickstart_scores_the_shipped_model_against_exact_depth(tmp_path):
     lines = []
-    result = quickstart.run("pretrained:ds_pmnet", 0, tmp_path / "out", log=lines.append)
+    result = quickstart.run("pretrained:ds_pmnet", 0, tmp_path / "out", log=lines.append,
+                            program_dir=tmp_path / "programs")
+    assert len(list((tmp_path / "programs").glob("*.jaxexport"))) == 1  # kept for the next run
     depth, gt = result["depth"], result["gt"]
     assert depth.shape == gt.shape == (quickstart.SCENE["height"], quickstart.SCENE["width"])
     # The printed figures are plain numpy functions of the written depth and the exact depth.
