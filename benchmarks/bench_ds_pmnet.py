@@ -2,6 +2,7 @@
 peak RSS of the whole process, and the parameter count, at the paper's evaluation sizes.
 
     python benchmarks/bench_ds_pmnet.py [--sizes 512x640x5,600x800x5,1152x1600x6] [--runs 3]
+    python benchmarks/bench_ds_pmnet.py --sizes 600x800x5 --baseline '' --profile 15   # where the time goes
 
 Each size runs in its own process (peak RSS is per process). The reference is the official
 PatchmatchNet in PyTorch on this kind of machine with 2 threads
@@ -38,7 +39,29 @@ def synthetic_inputs(height: int, width: int, views: int) -> tuple:
     return images, K, E, np.array([[2.0, 6.0]], np.float32)
 
 
-def child(height: int, width: int, views: int, runs: int, cache_dir: str | None, model_name: str = "ds_pmnet") -> dict:
+def _profile(compiled, args: tuple, top: int) -> dict:
+    """One forward of ``compiled`` under ``jax.profiler``: the time per model module (the first
+    two parts of each XLA operation's Flax path, e.g. ``DSPMNet/matcher4``) and the ``top``
+    costliest operations (``bench_train_step``'s table)."""
+    import collections
+    import tempfile
+
+    import bench_train_step
+    import jax
+
+    with tempfile.TemporaryDirectory(prefix="bench_ds_pmnet_trace_") as trace_dir:
+        with jax.profiler.trace(trace_dir):
+            jax.block_until_ready(compiled(*args))
+        ops = bench_train_step._profile_table(trace_dir, compiled.as_text(), 10**9)
+    modules = collections.Counter()
+    for op in ops:
+        parts = [x for x in op["op_name"].split("/") if x and not x.startswith("jit(")]
+        modules["/".join(parts[:2])] += op["ms"]
+    return {"modules": modules.most_common(12), "ops": ops[:top]}
+
+
+def child(height: int, width: int, views: int, runs: int, cache_dir: str | None, model_name: str = "ds_pmnet",
+          profile: int = 0) -> dict:
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -69,9 +92,12 @@ def child(height: int, width: int, views: int, runs: int, cache_dir: str | None,
         t0 = time.perf_counter()
         jax.block_until_ready(compiled(variables, images, Ks, Es, dr, jax.random.key(r)))
         times.append(time.perf_counter() - t0)
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-    return {"model": model_name, "size": f"{width}x{height}", "views": views, "params": int(params), "init_s": init_s,
-            "compile_s": compile_s, "forward_s": float(np.median(times[1:])), "runs_s": times[1:], "peak_rss_mib": rss,
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # before the profiler's own memory
+    args = (variables, images, Ks, Es, dr, jax.random.key(0))
+    extra = {"profile": _profile(compiled, args, profile)} if profile else {}
+    return {**extra, "model": model_name, "size": f"{width}x{height}", "views": views, "params": int(params),
+            "init_s": init_s, "compile_s": compile_s, "forward_s": float(np.median(times[1:])), "runs_s": times[1:],
+            "peak_rss_mib": rss,
             **{f"xla_{k}_mib": v for k, v in xla_mib.items()}}
 
 
@@ -82,12 +108,14 @@ def main(argv=None) -> int:
     parser.add_argument("--cache-dir", default=None)
     parser.add_argument("--baseline", default="600x800x5", help="HxWxV for our PatchmatchNet port, run in the "
                         "same session as a same-time baseline ('' = none)")
+    parser.add_argument("--profile", type=int, default=0, help="also trace one forward per size and print the time "
+                        "per model module and the N costliest XLA operations")
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--model", default="ds_pmnet", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.child:
         h, w, v = (int(x) for x in args.child.split("x"))
-        print(json.dumps(child(h, w, v, args.runs, args.cache_dir, args.model)))
+        print(json.dumps(child(h, w, v, args.runs, args.cache_dir, args.model, args.profile)))
         return 0
     ref_path = ROOT.parent / "shared" / "reference" / "patchmatchnet" / "perf_cpu.json"
     ref = json.loads(ref_path.read_text())["headline"]["800x600"] if ref_path.exists() else None
@@ -96,7 +124,8 @@ def main(argv=None) -> int:
     if args.baseline:
         jobs.append(("patchmatchnet", args.baseline))
     for model_name, size in jobs:
-        cmd = [sys.executable, __file__, "--child", size, "--runs", str(args.runs), "--model", model_name]
+        cmd = [sys.executable, __file__, "--child", size, "--runs", str(args.runs), "--model", model_name,
+               "--profile", str(args.profile)]
         if args.cache_dir is not None:
             cmd += ["--cache-dir", args.cache_dir]
         out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
@@ -124,6 +153,16 @@ def main(argv=None) -> int:
                 print(f"DS-PMNet {r['size']}: forward {r['forward_s'] / base[0]['forward_s']:.2f}x and peak RSS "
                       f"{r['peak_rss_mib'] / base[0]['peak_rss_mib']:.2f}x our PatchmatchNet port at "
                       f"{base[0]['size']} (same run)")
+    for r in rows:
+        if "profile" in r:
+            total = sum(ms for _, ms in r["profile"]["modules"])
+            print(f"\n{r['model']} {r['size']}, {r['views']} views: one profiled forward, by module ({total:.0f} ms "
+                  "in these)")
+            for name, ms in r["profile"]["modules"]:
+                print(f"{ms:9.1f} ms  {name}")
+            print("the costliest XLA operations:")
+            for x in r["profile"]["ops"]:
+                print(f"{x['ms']:9.1f} ms {x['count']:4d}x  {x['op'][:28]:28s} {x['op_name'][-90:]}")
     if ref:
         print(f"\nReference (official PatchmatchNet, torch, 2 threads, 800x600, 5 views): {ref['median_s']:.2f} s, "
               f"{ref['peak_rss_MiB']:.0f} MiB.")
