@@ -26,6 +26,7 @@ import argparse
 import json
 import os
 import pathlib
+import shutil
 import subprocess
 import sys
 import time
@@ -212,12 +213,16 @@ def main(argv=None) -> int:
     # Rounds alternate the runs (A B A B ...): this VM's speed drifts by tens of percent over
     # minutes, so a ratio is taken between medians of runs made side by side.
     rounds: list[list[dict]] = [[] for _ in runs]
-    for round_ in range(ns.rounds):
-        for i, (label, tree, overrides) in enumerate(runs):
-            print(f"measuring {label}, round {round_ + 1} of {ns.rounds} (compiling...)", file=sys.stderr, flush=True)
-            r = run_child(tree, config, overrides, ns)
-            r["label"] = label
-            rounds[i].append(r)
+    try:
+        for round_ in range(ns.rounds):
+            for i, (label, tree, overrides) in enumerate(runs):
+                print(f"measuring {label}, round {round_ + 1} of {ns.rounds} (compiling...)", file=sys.stderr,
+                      flush=True)
+                r = run_child(tree, config, overrides, ns)
+                r["label"] = label
+                rounds[i].append(r)
+    finally:
+        shutil.rmtree(pathlib.Path(ns.batch).parent, ignore_errors=True)  # the batch is the runs' alone
     results = []
     for (label, _, _), rs in zip(runs, rounds):
         steps = [r["step_s"] for r in rs]

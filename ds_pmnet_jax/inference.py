@@ -206,8 +206,7 @@ class Predictor:
 
     def __call__(self, variables, images, K, E, depth_range, key) -> dict:
         args = (variables, images, K, E, depth_range, key)
-        leaves, treedef = jax.tree_util.tree_flatten(args)
-        sig = (treedef, tuple((np.shape(x), x.dtype) for x in leaves))
+        sig = program_cache.signature_parts(args)
         run = self.runs.get(sig)
         if run is None:
             run = self.runs[sig] = self._compiled(args)

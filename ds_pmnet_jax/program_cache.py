@@ -37,11 +37,17 @@ def source_digest(package_dir: pathlib.Path = PACKAGE_DIR) -> str:
     return h.hexdigest()
 
 
-def signature(args: Sequence) -> str:
-    """The arguments' tree structure with each leaf's shape and dtype (PRNG keys by their key
-    type), as text: what a traced program is specialised to."""
+def signature_parts(args: Sequence) -> tuple:
+    """The arguments' tree structure and each leaf's ``(shape, dtype name)`` (PRNG keys by their
+    key type), hashable: what a traced program is specialised to."""
     leaves, treedef = jax.tree_util.tree_flatten(tuple(args))
-    return json.dumps([str(treedef), [[list(np.shape(x)), str(x.dtype)] for x in leaves]])
+    return treedef, tuple((tuple(np.shape(x)), str(x.dtype)) for x in leaves)
+
+
+def signature(args: Sequence) -> str:
+    """:func:`signature_parts` as text, for the file key."""
+    treedef, leaves = signature_parts(args)
+    return json.dumps([str(treedef), [[list(shape), dtype] for shape, dtype in leaves]])
 
 
 def program_key(name: str, static: dict, args: Sequence) -> str:

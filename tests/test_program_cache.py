@@ -125,10 +125,12 @@ def test_a_new_signature_is_compiled_then_the_freed_memory_released_then_run(por
         if name in ("/jax/core/compile/backend_compile_duration", "/jax/compilation_cache/cache_retrieval_time_sec"):
             order.append("compile")
 
-    monkeypatch.setattr(runtime, "release_freed_memory", lambda: order.append("release") or True)
+    predict = inference.make_predict_fn(cfg)
+    # Before the run: the predictor records a signature's run only after compiling and releasing.
+    monkeypatch.setattr(runtime, "release_freed_memory",
+                        lambda: order.append("release" if not predict.runs else "release after a run") or True)
     jax.monitoring.register_event_duration_secs_listener(on_event)
     try:
-        predict = inference.make_predict_fn(cfg)
         first = predict(*args)
         assert order and set(order[:-1]) == {"compile"} and order[-1] == "release", order
         second = predict(*args)
