@@ -9,6 +9,7 @@ name ends in ``_cf``).
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -37,19 +38,20 @@ def groupwise_correlation(ref: jax.Array, warped: jax.Array, groups: int) -> jax
     return jnp.mean(prod.reshape(prod.shape[:-1] + (groups, channels // groups)), axis=-1)
 
 
-def groupwise_correlation_cf(ref: jax.Array, warped: jax.Array, groups: int) -> jax.Array:
+def groupwise_correlation_cf(ref: jax.Array, warped_planes: Sequence[jax.Array], groups: int) -> jax.Array:
     """:func:`groupwise_correlation` with the groups first: ``[B, G, D, H, W]``.
 
-    ``ref [B, H, W, C]`` (broadcast over D), ``warped [B, D, H, W, C]``. The per-group means are
-    written as sums of channel planes, so XLA:CPU fuses them with the bilinear warp that makes
-    ``warped`` and never stores it, which makes it faster than the channels-last form.
+    ``ref [B, H, W, C]`` (broadcast over D), ``warped_planes`` the C warped channels, each
+    ``[B, D, H, W]`` (``geometry.warp_feature_planes``). The per-group means are written as
+    sums of channel planes, so XLA:CPU fuses them with the bilinear warp that makes the planes
+    and never stores them, which makes it faster than the channels-last form.
     """
-    channels = warped.shape[-1]
+    channels = len(warped_planes)
     if channels % groups:
         raise ValueError(f"groups={groups} must divide the channel count {channels}")
     per = channels // groups
     ref = ref[:, None]
-    return jnp.stack([sum(ref[..., c] * warped[..., c] for c in range(g * per, (g + 1) * per)) / per
+    return jnp.stack([sum(ref[..., c] * warped_planes[c] for c in range(g * per, (g + 1) * per)) / per
                       for g in range(groups)], axis=1)
 
 
@@ -63,8 +65,8 @@ def view_correlation(ref_features: jax.Array, src_features: jax.Array, depth: ja
                      E_ref: jax.Array, K_src: jax.Array, E_src: jax.Array, groups: int, *,
                      layout: str = "groups_last", min_z: float = 1e-3) -> jax.Array:
     """One source view's matching cost: its features warped to every per-pixel hypothesis
-    (``geometry.warp_features``, zeros outside its image) and correlated group-wise with the
-    reference.
+    (``geometry.warp_features``, or ``warp_feature_planes`` with the groups first; zeros
+    outside its image) and correlated group-wise with the reference.
 
     Args:
       ref_features: ``[B, H, W, C]``; src_features: ``[B, H_s, W_s, C]``.
@@ -77,11 +79,12 @@ def view_correlation(ref_features: jax.Array, src_features: jax.Array, depth: ja
     Returns:
       ``[B, D, H, W, G]`` (groups last) or ``[B, G, D, H, W]`` (groups first).
     """
-    warped, _ = geometry.warp_features(src_features, depth, K_ref, E_ref, K_src, E_src, min_z=min_z, xnp=jnp)
     if layout == "groups_first":
+        planes, _ = geometry.warp_feature_planes(src_features, depth, K_ref, E_ref, K_src, E_src, min_z=min_z)
         # Stored once: otherwise XLA fuses the gather-based correlation into each channel sum
         # of what reads it (DS-PMNet's uncertainty branch) and recomputes it there, once per sum.
-        return jax.lax.optimization_barrier(groupwise_correlation_cf(ref_features, warped, groups))
+        return jax.lax.optimization_barrier(groupwise_correlation_cf(ref_features, planes, groups))
+    warped, _ = geometry.warp_features(src_features, depth, K_ref, E_ref, K_src, E_src, min_z=min_z, xnp=jnp)
     return groupwise_correlation(ref_features, warped, groups)
 
 

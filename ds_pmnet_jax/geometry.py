@@ -220,6 +220,42 @@ def bilinear_sample(
     return out, inside
 
 
+def bilinear_sample_planes(image: Array, coords: Array) -> tuple[list[Array], Array]:
+    """:func:`bilinear_sample_batch` (zeros padding, JAX only) returning one array per channel.
+
+    ``image [B, H, W, C]``, ``coords [B, ..., 2]`` (pixels ``(x, y)``) -> ``([C arrays
+    [B, ...]], inside [B, ...])``, the same values as the channels of ``bilinear_sample_batch``.
+    Each channel is gathered from its own plane, so a fused consumer that reads a few channels
+    at a time (the group-wise correlation) sweeps those planes only, where a gather of
+    channel rows brings every channel of the map through the cache.
+    """
+    batch, height, width, channels = image.shape
+    x, y = coords[..., 0], coords[..., 1]
+    inside = (x >= 0) & (x <= width - 1) & (y >= 0) & (y <= height - 1)
+    x0 = jnp.floor(x)
+    y0 = jnp.floor(y)
+    wx1 = x - x0
+    wy1 = y - y0
+    x0i = x0.astype(jnp.int32)
+    y0i = y0.astype(jnp.int32)
+    planes = jnp.moveaxis(image, -1, 1).reshape(batch, channels, height * width)
+    lead = coords.shape[1:-1]
+    flat_index = jnp.arange(batch, dtype=jnp.int32).reshape((batch,) + (1,) * len(lead)) * (height * width)
+    taps = []
+    for dy, wy in ((0, 1.0 - wy1), (1, wy1)):
+        for dx, wx in ((0, 1.0 - wx1), (1, wx1)):
+            xi = x0i + dx
+            yi = y0i + dy
+            ok = (xi >= 0) & (xi <= width - 1) & (yi >= 0) & (yi <= height - 1)
+            index = flat_index + jnp.clip(yi, 0, height - 1) * width + jnp.clip(xi, 0, width - 1)
+            taps.append((index, jnp.where(ok, wx * wy, 0.0).astype(image.dtype)))
+    out = []
+    for c in range(channels):
+        plane = planes[:, c].reshape(-1)
+        out.append(sum(plane.at[index].get(mode="promise_in_bounds") * w for index, w in taps))
+    return out, inside
+
+
 def bilinear_sample_batch(image: Array, coords: Array, *, padding: str = "zeros", xnp=None):
     """:func:`bilinear_sample` over a leading batch axis: image ``[B, H, W, C]``, coords ``[B, ..., 2]``."""
     xnp = get_xnp(image, coords, xnp=xnp)
@@ -227,6 +263,15 @@ def bilinear_sample_batch(image: Array, coords: Array, *, padding: str = "zeros"
         results = [bilinear_sample(i, c, padding=padding, xnp=np) for i, c in zip(image, coords)]
         return np.stack([r[0] for r in results]), np.stack([r[1] for r in results])
     return jax.vmap(lambda i, c: bilinear_sample(i, c, padding=padding, xnp=jnp))(image, coords)
+
+
+def warp_feature_planes(src_features: Array, depth: Array, K_ref: Array, E_ref: Array, K_src: Array, E_src: Array,
+                        *, min_z: float = 1e-3) -> tuple[list[Array], Array]:
+    """:func:`warp_features` (JAX only) with the warped features as one ``[B, D, H, W]`` array
+    per channel (:func:`bilinear_sample_planes`); ``valid`` as there."""
+    coords, in_front = reproject_hypotheses(depth, K_ref, E_ref, K_src, E_src, min_z=min_z, xnp=jnp)
+    planes, inside = bilinear_sample_planes(src_features, coords)
+    return planes, in_front & inside
 
 
 def hypothesis_homography(K_ref: Array, E_ref: Array, K_src: Array, E_src: Array, *, xnp=None):

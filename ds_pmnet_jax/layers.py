@@ -334,9 +334,22 @@ class PointwiseConv3dBnReLU(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
-        planes = _PointwiseKernel(self.features, name="conv")([x[:, i] for i in range(x.shape[1])])
-        planes = _PlaneBatchNorm(name="bn")(planes, train)
+        inputs = [x[:, i] for i in range(x.shape[1])]
+        if train or self.is_initializing():
+            planes = _PlaneBatchNorm(name="bn")(_PointwiseKernel(self.features, name="conv")(inputs), train)
+        else:
+            planes = _folded_pointwise_bn(self.variables["params"], self.variables["batch_stats"]["bn"], inputs)
         return jnp.stack([nn.relu(p) for p in planes], axis=1)
+
+
+def _folded_pointwise_bn(params, stats, planes: list[jax.Array]) -> list[jax.Array]:
+    """Eval mode of ``_PointwiseKernel -> _PlaneBatchNorm`` with the normalisation folded into
+    the kernel: ``sum_i (k_io m_o) x_i + (beta_o - mean_o m_o)``, ``m = gamma / sqrt(var + eps)``.
+    The same function with two fewer operations per output voxel."""
+    mul = params["bn"]["scale"] * jax.lax.rsqrt(stats["var"] + BN_EPSILON)
+    kernel = (params["conv"]["kernel"][0, 0, 0] * mul).astype(planes[0].dtype)
+    offset = (params["bn"]["bias"] - stats["mean"] * mul).astype(planes[0].dtype)
+    return [sum(kernel[i, o] * p for i, p in enumerate(planes)) + offset[o] for o in range(kernel.shape[1])]
 
 
 def pointwise_chain(x: jax.Array, channels: Sequence[int], names: Sequence[str], train: bool = False, *,
@@ -359,6 +372,38 @@ def pointwise_chain(x: jax.Array, channels: Sequence[int], names: Sequence[str],
         else:
             x = Conv3dBnReLU(features, 1, 1, 0, name=name)(x, train)
     return x
+
+
+class PlaneConv2d(nn.Module):
+    """``conv(features, kernel_size)`` (stride 1, "same" zero padding, with bias) on a
+    channels-first map ``[B, C_in, H, W] -> [B, features, H, W]``, written as sums of shifted
+    channel planes.
+
+    The variables are exactly those of ``conv(features, kernel_size)``, ``kernel [kH, kW, C_in,
+    features]`` and ``bias [features]`` with the same initialisers, so the two are
+    interchangeable in a checkpoint. For a small head over a channels-first map it saves the
+    transpose to channels last that a library convolution needs; the padded input is stored
+    once.
+    """
+
+    features: int
+    kernel_size: int = 3
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        k = self.kernel_size
+        if k % 2 != 1:
+            raise ValueError(f"PlaneConv2d needs an odd kernel_size, got {k}")
+        _, cin, height, width = x.shape
+        kernel = self.param("kernel", torch_kernel_init, (k, k, cin, self.features)).astype(x.dtype)
+        bias = self.param("bias", nn.initializers.zeros, (self.features,)).astype(x.dtype)
+        r = k // 2
+        # Stored once, padded: otherwise XLA:CPU fuses whatever computes x into every tap.
+        padded = jax.lax.optimization_barrier(jnp.pad(x, ((0, 0), (0, 0), (r, r), (r, r))))
+        taps = [(ky, kx, c, padded[:, c, ky:ky + height, kx:kx + width])
+                for ky in range(k) for kx in range(k) for c in range(cin)]
+        return jnp.stack([sum(kernel[ky, kx, c, o] * tap for ky, kx, c, tap in taps) + bias[o]
+                          for o in range(self.features)], axis=1)
 
 
 class ConvTranspose2d(nn.Module):

@@ -83,10 +83,11 @@ def test_groupwise_correlation_matches_numpy():
     np.testing.assert_allclose(out, expected, atol=1e-6)
     with pytest.raises(ValueError, match="divide"):
         costs.groupwise_correlation(jnp.asarray(ref), jnp.asarray(warped), 3)
-    first = np.asarray(costs.groupwise_correlation_cf(jnp.asarray(ref), jnp.asarray(warped), 4))
+    planes = list(jnp.moveaxis(jnp.asarray(warped), -1, 0))
+    first = np.asarray(costs.groupwise_correlation_cf(jnp.asarray(ref), planes, 4))
     np.testing.assert_allclose(first, np.moveaxis(expected, -1, 1), atol=1e-6)
     with pytest.raises(ValueError, match="divide"):
-        costs.groupwise_correlation_cf(jnp.asarray(ref), jnp.asarray(warped), 3)
+        costs.groupwise_correlation_cf(jnp.asarray(ref), planes, 3)
 
 
 def test_weighted_view_aggregation_matches_numpy():

@@ -145,6 +145,13 @@ def test_warp_equals_naive_per_pixel_loop():
     warped_np, valid_np = g.warp_features(feats, depth, Ks, E_ref, Ks, E_src)
     np.testing.assert_allclose(warped_np, expected, atol=1e-5)
     np.testing.assert_array_equal(valid_np, expected_valid)
+    # One plane per channel (the groups-first correlation's warp): the same values and mask.
+    planes, valid_planes = g.warp_feature_planes(
+        jnp.asarray(feats), jnp.asarray(depth), jnp.asarray(Ks, jnp.float32), jnp.asarray(E_ref, jnp.float32),
+        jnp.asarray(Ks, jnp.float32), jnp.asarray(E_src, jnp.float32))
+    assert len(planes) == C and planes[0].shape == (B, D, H, W)
+    np.testing.assert_allclose(np.stack(planes, axis=-1), expected, atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(valid_planes), expected_valid)
 
 
 def _render_plane(K, E, H, W, n, c):
@@ -274,6 +281,14 @@ def test_jit_vmap_grad_and_no_retrace():
         return jnp.sum(jnp.where(v[..., None], w, 0.0) ** 2)
 
     gf, gd = jax.grad(loss, argnums=(0, 1))(feats, depth)
+
+    def loss_planes(f, d):
+        planes, v = g.warp_feature_planes(f, d, Kb, Er, Kb, Es)
+        return jnp.sum(jnp.where(v[..., None], jnp.stack(planes, axis=-1), 0.0) ** 2)
+
+    # The per-channel-plane warp has the same gradients (its gathers' transposes are scatters).
+    for a, b in zip(jax.grad(loss_planes, argnums=(0, 1))(feats, depth), (gf, gd)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-4)
     assert np.all(np.isfinite(gf)) and np.all(np.isfinite(gd))
     assert np.abs(gf).sum() > 0 and np.abs(gd).sum() > 0
     direction = jnp.asarray(rng.normal(size=depth.shape), jnp.float32)

@@ -188,6 +188,35 @@ def test_pointwise_channels_first_block_is_conv3d_bn_relu():
         np.testing.assert_allclose(got_upd["batch_stats"]["bn"][key], want_upd["batch_stats"]["bn"][key], rtol=1e-5)
 
 
+def test_plane_conv2d_is_the_channels_last_conv_on_planes():
+    """PlaneConv2d has conv(features, 3)'s variables (the same tree and initial values) and, on a
+    channels-first map, its output, checked against a numpy loop over the taps."""
+    rng = np.random.default_rng(12)
+    cin, cout, k = 5, 3, 3
+    x = rng.normal(size=(2, cin, 6, 7)).astype(np.float32)  # [B, C, H, W]
+    ref_module = layers.conv(cout, k)
+    ref_vars = ref_module.init(jax.random.key(0), jnp.asarray(np.moveaxis(x, 1, -1)))
+    planes = layers.PlaneConv2d(cout, k)
+    variables = planes.init(jax.random.key(0), jnp.asarray(x))
+    assert jax.tree_util.tree_structure(variables) == jax.tree_util.tree_structure(ref_vars)
+    for a, b in zip(jax.tree_util.tree_leaves(variables), jax.tree_util.tree_leaves(ref_vars)):
+        np.testing.assert_array_equal(a, b)
+    kernel = rng.normal(size=(k, k, cin, cout)).astype(np.float32)
+    bias = rng.normal(size=(cout,)).astype(np.float32)
+    variables = {"params": {"kernel": jnp.asarray(kernel), "bias": jnp.asarray(bias)}}
+    got = np.asarray(planes.apply(variables, jnp.asarray(x)))
+    padded = np.pad(x.astype(np.float64), ((0, 0), (0, 0), (1, 1), (1, 1)))
+    want = np.zeros((2, cout, 6, 7)) + bias[None, :, None, None]
+    for ky in range(k):
+        for kx in range(k):
+            want += np.einsum("bchw,co->bohw", padded[:, :, ky:ky + 6, kx:kx + 7], kernel[ky, kx])
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.moveaxis(np.asarray(ref_module.apply(variables, jnp.asarray(np.moveaxis(x, 1, -1)))),
+                                           -1, 1), want, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="odd"):
+        layers.PlaneConv2d(cout, 2).init(jax.random.key(0), jnp.asarray(x))
+
+
 class _ChainCaller(nn.Module):
     channels_first: bool = False
 

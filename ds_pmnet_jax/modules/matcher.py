@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 
 from ds_pmnet_jax import costs, geometry, samplers
-from ds_pmnet_jax.layers import Conv3d, Conv3dBnReLU, conv, pointwise_chain
+from ds_pmnet_jax.layers import Conv3d, Conv3dBnReLU, PlaneConv2d, conv, pointwise_chain
 
 LAYOUTS = ("auto", "groups_first", "groups_last")
 
@@ -64,10 +64,12 @@ class UncertaintyBranch(nn.Module):
             # volume, where two reductions over a non-minor axis read it twice.
             planes = [x[:, :, d] for d in range(x.shape[2])]
             pooled = [functools.reduce(jnp.maximum, planes), sum(planes) / len(planes)]
-            embedding = jnp.moveaxis(jnp.concatenate(pooled, axis=1), 1, -1)
+            # The head reads it channels first: no transpose to channels last.
+            embedding = jnp.concatenate(pooled, axis=1)
+            out = jnp.moveaxis(PlaneConv2d(3, 3, name="head")(embedding), 1, -1)
         else:
             embedding = jnp.concatenate([jnp.max(x, axis=1), jnp.mean(x, axis=1)], axis=-1)
-        out = conv(3, 3, name="head")(embedding)
+            out = conv(3, 3, name="head")(embedding)
         alpha = jax.nn.softmax(out[..., :2], axis=-1)
         sigma2 = self.sigma1 + jax.nn.softplus(out[..., 2])
         return alpha, sigma2
