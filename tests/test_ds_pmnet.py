@@ -91,8 +91,8 @@ def test_groupwise_correlation_matches_numpy():
 
 
 def test_weighted_view_aggregation_matches_numpy():
-    """``sum_i w_i S_i / (sum_i w_i + eps)`` from the per-view step, in both cost layouts, with
-    the weight net's output passed through."""
+    """``sum_i w_i S_i / (sum_i w_i + eps)`` from the per-view step, in both cost layouts (groups
+    first also with the channel-plane warp), with the weight net's output passed through."""
     rng = np.random.default_rng(4)
     B, D, H, W, C, G, S = 1, 3, 4, 5, 8, 4, 3
     ref = jnp.asarray(rng.normal(size=(B, H, W, C)), jnp.float32)
@@ -104,11 +104,12 @@ def test_weighted_view_aggregation_matches_numpy():
     weights = rng.uniform(0.1, 1.0, (S, B, H, W)).astype(np.float32)
     sims = [np.asarray(costs.groupwise_correlation(ref, geometry.warp_features(src[v], depth, K, E_ref, K, E_src[v],
                                                                                  xnp=jnp)[0], G)) for v in range(S)]
-    for layout in ("groups_last", "groups_first"):
+    for layout, planes in (("groups_last", False), ("groups_first", False), ("groups_first", True)):
         carry = (0.0, 0.0)
         for v in range(S):
             carry, (w, aux) = costs.add_weighted_view(carry, ref, src[v], depth, K, E_ref, K, E_src[v], G,
-                                                      lambda cost, v=v: (jnp.asarray(weights[v]), cost), layout=layout)
+                                                      lambda cost, v=v: (jnp.asarray(weights[v]), cost), layout=layout,
+                                                      channel_planes=planes)
             np.testing.assert_array_equal(w, weights[v])
             cost = np.asarray(aux) if layout == "groups_last" else np.moveaxis(np.asarray(aux), 1, -1)
             np.testing.assert_allclose(cost, sims[v], atol=1e-6)

@@ -3,6 +3,7 @@ time and the matcher on row windows, against the batched / untiled modules with 
 variables; the row plan against a brute-force check of its promises."""
 
 import dataclasses
+import re
 
 import flax.linen as nn
 import jax
@@ -143,6 +144,21 @@ def test_model_with_row_windows_equals_the_untiled_forward():
     want, got = plain(variables), saved(variables)
     for key in ("depth", "confidence", "uncertainty", "mixture_confidence"):
         np.testing.assert_allclose(got[key], want[key], atol=1e-4, err_msg=key)
+
+
+def test_warp_channel_planes_compute_the_same_matcher():
+    """The channel-plane warp (groups first) gives the matcher's outputs of the channel-row
+    warp, and the channel-row gathers are gone from its program."""
+    kwargs = dict(groups=4, uncertainty_channels=(8, 4), regulariser_channels=4, layout="groups_first")
+    inputs = _matcher_inputs(seed=8)
+    variables = _perturb(ProbabilisticMatcher(**kwargs).init(jax.random.key(0), *inputs))
+    rows, planes = (ProbabilisticMatcher(**kwargs, warp_channel_planes=p) for p in (False, True))
+    want, got = rows.apply(variables, *inputs), planes.apply(variables, *inputs)
+    for key in want:
+        np.testing.assert_allclose(got[key], want[key], atol=1e-5, err_msg=key)
+    row_gather = re.compile(rf"slice_sizes=\([1, ]*{inputs[0].shape[-1]}\)")  # a whole channel row per index
+    assert row_gather.search(str(jax.make_jaxpr(lambda *a: rows.apply(variables, *a))(*inputs)))
+    assert not row_gather.search(str(jax.make_jaxpr(lambda *a: planes.apply(variables, *a))(*inputs)))
 
 
 def test_regulariser_depth_blocks_compute_the_same_function_for_inference_only():

@@ -46,10 +46,15 @@ def test_shipped_configs_written_with_the_old_eps_name_load_with_the_same_values
     assert raw["eps"] == [0.0, 2.0, 2.0, 1.0] and "perturbation_range" not in raw  # the file as shipped
     model = config_lib.load_json(folder / "model_config.json")
     assert isinstance(model, DSPMNetConfig) and model.perturbation_range == (0.0, 2.0, 2.0, 1.0)
-    assert {k: v for k, v in config_lib.to_dict(model).items() if k != "perturbation_range"} == \
-        {k: v for k, v in raw.items() if k != "eps"}
+    current = config_lib.to_dict(model)
+    assert {k: current[k] for k in raw if k != "eps"} == {k: v for k, v in raw.items() if k != "eps"}
+    # Fields added after the weights were shipped (speed settings) take their defaults.
+    newer = set(current) - set(raw) - {"perturbation_range"}
+    assert newer == {"warp_channel_planes"}
+    assert all(getattr(model, k) == getattr(DSPMNetConfig(), k) for k in newer)
     assert checkpoints.eval_defaults("pretrained:ds_pmnet").model == model
-    assert config_lib.upgrade(raw) == config_lib.to_dict(model)
+    upgraded = config_lib.upgrade(raw)
+    assert upgraded == {k: v for k, v in current.items() if k not in newer}
 
 
 def test_evaluate_runs_the_shipped_model_by_name_without_a_config(tmp_path, capsys):

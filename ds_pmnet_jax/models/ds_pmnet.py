@@ -85,6 +85,10 @@ class DSPMNetConfig:
         inference, groups last for training), ``"groups_first"`` or ``"groups_last"``: the same
         function and variables, a speed and compile-time trade-off
         (``modules.matcher.resolve_layout``).
+      warp_channel_planes: per level, with the groups-first layout only: the warp gathers each
+        feature channel from its own plane (``geometry.warp_feature_planes``), the same function.
+        It is faster on the finest level, whose 8-channel map is larger than the CPU's caches,
+        and slower on the coarse levels' small maps with 16 to 64 channels.
     """
 
     feature_channels: tuple = (64, 32, 16, 8)
@@ -115,12 +119,13 @@ class DSPMNetConfig:
     min_z: float = 1e-3
     eval_tile_size: int = 8_000_000
     matcher_layout: str = "auto"
+    warp_channel_planes: tuple = (False, False, False, True)
 
     # Old field names still read from saved configs and overrides (ds_pmnet_jax.config).
     RENAMED: ClassVar[dict] = {"eps": "perturbation_range"}
 
     def __post_init__(self):
-        for name in ("feature_channels", "m1", "m2", "perturbation_range", "groups"):
+        for name in ("feature_channels", "m1", "m2", "perturbation_range", "groups", "warp_channel_planes"):
             if len(getattr(self, name)) != NUM_LEVELS:
                 raise ValueError(f"DSPMNetConfig.{name} needs one value per level (4), got {getattr(self, name)}")
         if self.propagation not in ("plane_flow", "fixed"):
@@ -242,7 +247,8 @@ class DSPMNet(nn.Module):
                                   regulariser_channels=cfg.regulariser_channels,
                                   regulariser_depth_blocks=cfg.regulariser_depth_blocks, sigma1=cfg.sigma1,
                                   visibility_radius=cfg.visibility_radius, squared=cfg.visibility_squared,
-                                  min_z=cfg.min_z, layout=cfg.matcher_layout)
+                                  min_z=cfg.min_z, layout=cfg.matcher_layout,
+                                  warp_channel_planes=bool(cfg.warp_channel_planes[level - 1]))
             matcher_in = (feats[level - 1][:, 0], feats[level - 1][:, 1:], hyps, depth_range, K_l, E)
             volume = hyps.shape[1] * h * w
             tiles = -(-volume // cfg.eval_tile_size) if cfg.eval_tile_size > 0 else 1

@@ -93,6 +93,7 @@ class SourceViewStep(nn.Module):
     min_z: float = 1e-3
     train: bool = False
     layout: str = "groups_last"
+    warp_channel_planes: bool = False
 
     @nn.compact
     def __call__(self, carry, xs, ref_features, depth, K_ref, E_ref):
@@ -107,7 +108,7 @@ class SourceViewStep(nn.Module):
         sum_cost, sum_vis, sum_sigma = carry
         (sum_cost, sum_vis), (vis, (alpha, sigma2)) = costs.add_weighted_view(
             (sum_cost, sum_vis), ref_features, src_features, depth, K_ref, E_ref, K_src, E_src, self.groups,
-            visibility, layout=self.layout, min_z=self.min_z)
+            visibility, layout=self.layout, min_z=self.min_z, channel_planes=self.warp_channel_planes)
         return (sum_cost, sum_vis, sum_sigma + vis * sigma2), (alpha, sigma2, vis)
 
 
@@ -144,6 +145,8 @@ class ProbabilisticMatcher(nn.Module):
     function and variables either way). ``regulariser_depth_blocks`` are the regulariser's
     ``depth_blocks`` for inference; training uses ``(1, 1, 1)``. ``visibility_radius`` is R2;
     ``denominator_eps`` keeps the two visibility-weighted means finite where ``sum u_i`` is 0.
+    ``warp_channel_planes``: with the groups first, the warp gathers each channel from its own
+    plane (``costs.view_correlation``'s ``channel_planes``; the same function, a speed setting).
     """
 
     groups: int
@@ -156,6 +159,7 @@ class ProbabilisticMatcher(nn.Module):
     min_z: float = 1e-3
     denominator_eps: float = 1e-5
     layout: str = "auto"
+    warp_channel_planes: bool = False
 
     @nn.compact
     def __call__(self, ref_features, src_features, t, depth_range, K, E, train: bool = False):
@@ -180,7 +184,7 @@ class ProbabilisticMatcher(nn.Module):
         )
         layout = resolve_layout(self.layout, train)
         step = scan(self.groups, self.uncertainty_channels, self.sigma1, self.visibility_radius, self.squared,
-                    self.min_z, train, layout, name="views")
+                    self.min_z, train, layout, warp_channel_planes=self.warp_channel_planes, name="views")
         dtype = ref_features.dtype
         groups_first = layout == "groups_first"
         volume = ((batch, self.groups, num_hyp, height, width) if groups_first
