@@ -36,7 +36,8 @@ ours the trace and the XLA compile with the persistent compilation cache off, an
 forward); the peak RSS of the process (``ru_maxrss``). A measurement during which other
 processes used the CPU (the process's CPU time below ``--min-cpu-share`` of the machine's busy
 time, as ``bench_train_step.py`` checks) is repeated up to ``--attempts`` times; the discarded
-runs are counted.
+runs are counted. GFLOP is the model's arithmetic as XLA counts it (:func:`model_gflop`), and
+GFLOP/s that over the median forward: the official's count is the port's, the same network.
 """
 
 from __future__ import annotations
@@ -195,9 +196,27 @@ def ours_child(ns) -> dict:
     t3 = time.perf_counter()
     jax.block_until_ready(compiled(variables, *args))  # the warm-up forward
     out = _timed(lambda: jax.block_until_ready(compiled(variables, *args)), ns.runs)
+    out["gflop"] = model_gflop(model_config, variables, args)
     return {**out, "import_s": import_s, "init_s": t1 - t0, "compile_s": t2 - t1, "first_forward_s": t3 - t2,
             "first_call_s": t3 - t0, "threads": len(os.sched_getaffinity(0)), "version": f"JAX {jax.__version__}",
             "devices": str(jax.devices())}
+
+
+def model_gflop(model_config, variables, args) -> float:
+    """The model's arithmetic in GFLOP: XLA's count (``cost_analysis``) of the forward as traced,
+    before XLA's own rewrites. DS-PMNet is counted with ``regulariser_depth_blocks=(1, 1, 1)``:
+    its inference blocks compute the same function with banded kernels, whose zeros would count."""
+    import dataclasses
+
+    import jax
+
+    from ds_pmnet_jax import inference
+    from ds_pmnet_jax.models.ds_pmnet import DSPMNetConfig
+
+    if isinstance(model_config, DSPMNetConfig):
+        model_config = dataclasses.replace(model_config, regulariser_depth_blocks=(1, 1, 1))
+    forward = inference.make_predict_fn(model_config, {}).forward
+    return jax.jit(forward).lower(variables, *args).cost_analysis()["flops"] / 1e9
 
 
 # ---------------------------------------------------------------------------------------------
@@ -252,6 +271,11 @@ def table(results: list[dict], ns, cpu: str) -> str:
         ratio = f"{r[key] / ref:.2f}" if ref and r["model"] != "official" else ""
         return f"{r[key]:{fmt}} | {ratio}"
 
+    def flops(r):  # the official's arithmetic is our port's: the same network
+        gflop = ports.get(r["size"]) if r["model"] == "official" else r.get("gflop")
+        return f"{gflop:.1f} | {gflop / r['median_s']:.1f}" if gflop else " | "
+
+    ports = {r["size"]: r["gflop"] for r in results if r["model"].startswith("patchmatchnet") and r.get("gflop")}
     versions = {r["model"]: r["version"] for r in results}
     lines = [f"DTU scan24, view 0 (sources 1, 10, 9, 12), batch 1; CPU: {cpu}",
              f"{ns.threads or 'default'} threads; {versions.get('official', '')} ({ns.official}, c6d2dce, "
@@ -259,17 +283,18 @@ def table(results: list[dict], ns, cpu: str) -> str:
              f"; forward: median of {ns.runs} after one warm-up",
              "",
              "| input | model | forward median (s) | ours / official | first call (s) | ours / official "
-             "| peak RSS (MiB) | ours / official | CPU share | discarded |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| peak RSS (MiB) | ours / official | GFLOP | GFLOP/s | CPU share | discarded |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         noisy = " (noisy)" if r["noisy"] else ""
         lines.append(f"| {r['size']} | {LABELS[r['model']]} | {cell(r, 'median_s', '.3f')}{noisy} | "
                      f"{cell(r, 'first_call_s', '.2f')} | {cell(r, 'peak_rss_MiB', '.0f')} | "
-                     f"{r['cpu_share']:.0%} | {r['discarded']} |")
+                     f"{flops(r)} | {r['cpu_share']:.0%} | {r['discarded']} |")
     discarded = sum(r["discarded"] for r in results)
     lines += ["", "first call: model construction and weight loading, compile (ours: trace + XLA compile, no "
               "persistent cache; torch has none) and the first forward. peak RSS: the process's ru_maxrss. "
-              "CPU share: the process's CPU time over the machine's busy time.",
+              "GFLOP: XLA's count of the model's arithmetic (bench_vs_official.model_gflop; the official's is "
+              "the port's, the same network). CPU share: the process's CPU time over the machine's busy time.",
               f"{discarded} noisy run(s) discarded (min CPU share {ns.min_cpu_share:g}, {ns.attempts} attempts)."]
     return "\n".join(lines)
 
