@@ -28,7 +28,9 @@ def synthetic_inputs(height: int, width: int, views: int) -> tuple:
     """Random images on a synthetic camera rig, batch 1: ``images [1, V, H, W, 3]`` float32 in
     [0, 1] (seed 0), ``K [1, V, 3, 3]`` (focal 0.8 W, centred), ``E [1, V, 4, 4]`` (identity
     rotations, baselines -0.1..0.1 along x) and ``depth_range [1, 2]`` = (2, 6), all numpy. A
-    forward's time does not depend on the pixels, so the speed benchmarks share these."""
+    forward's time does not depend on the pixels, so the speed benchmarks share these. It does
+    depend on the rig: the warps' gathers land on nearby pixels with these small baselines, and
+    cost more on real scenes (``bench_variants.py`` and ``bench_vs_official.py`` use scan24)."""
     import numpy as np
 
     images = np.random.default_rng(0).uniform(size=(1, views, height, width, 3)).astype(np.float32)
