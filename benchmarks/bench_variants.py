@@ -45,9 +45,8 @@ def main(argv=None) -> int:
     import jax
     import numpy as np
 
-    from ds_pmnet_jax import checkpoints, inference, runtime
     from ds_pmnet_jax import config as config_lib
-    from ds_pmnet_jax.models.patchmatchnet import PatchmatchNetConfig, params_from_state_dict
+    from ds_pmnet_jax import inference, runtime
 
     width, height = (int(x) for x in ns.size.split("x"))
     with tempfile.TemporaryDirectory(prefix="bench_variants_") as tmp:
@@ -55,11 +54,7 @@ def main(argv=None) -> int:
         bench_vs_official.write_inputs(width, height, path)
         with np.load(path) as f:
             args = [jax.device_put(f[k][None]) for k in ("images", "K", "E", "depth_range")] + [jax.random.key(0)]
-    if ns.model == "patchmatchnet":
-        with np.load(bench_vs_official.REFERENCE / "model_000007_weights.npz") as f:
-            variables, base = params_from_state_dict({k: f[k] for k in f.files}), PatchmatchNetConfig()
-    else:
-        variables, base = checkpoints.load_variables(checkpoints.resolve("pretrained:ds_pmnet"))
+    variables, base = bench_vs_official.load_model(ns.model)
     compiled, compile_s, depth = [], [], []
     for variant in variants:
         cfg = config_lib.apply_overrides(base, [o for o in variant.split(";") if o])

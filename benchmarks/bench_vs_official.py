@@ -169,19 +169,14 @@ def ours_child(ns) -> dict:
     import jax
     import numpy as np
 
-    from ds_pmnet_jax import checkpoints, inference, runtime
-    from ds_pmnet_jax.models.patchmatchnet import PatchmatchNetConfig, params_from_state_dict
+    from ds_pmnet_jax import inference, runtime
 
     import_s = time.perf_counter() - t0
     jax.config.update("jax_enable_compilation_cache", False)  # the first call compiles, as on a fresh machine
     with np.load(ns.inputs) as f:
         args = [jax.device_put(f[k][None]) for k in ("images", "K", "E", "depth_range")] + [jax.random.key(0)]
     t0 = time.perf_counter()
-    if ns.child.startswith("patchmatchnet"):
-        with np.load(REFERENCE / "model_000007_weights.npz") as f:
-            variables, model_config = params_from_state_dict({k: f[k] for k in f.files}), PatchmatchNetConfig()
-    else:
-        variables, model_config = checkpoints.load_variables(checkpoints.resolve("pretrained:ds_pmnet"))
+    variables, model_config = load_model("patchmatchnet" if ns.child.startswith("patchmatchnet") else "ds_pmnet")
     variables = jax.device_put(variables)
     t1 = time.perf_counter()
     # The forward as evaluate.py compiles it: with the model's XLA options (inference.MODEL_COMPILER_OPTIONS),
@@ -200,6 +195,20 @@ def ours_child(ns) -> dict:
     return {**out, "import_s": import_s, "init_s": t1 - t0, "compile_s": t2 - t1, "first_forward_s": t3 - t2,
             "first_call_s": t3 - t0, "threads": len(os.sched_getaffinity(0)), "version": f"JAX {jax.__version__}",
             "devices": str(jax.devices())}
+
+
+def load_model(name: str) -> tuple:
+    """``(variables, model config)`` of ``"patchmatchnet"`` (the official paper weights, from
+    ``model_000007_weights.npz``) or ``"ds_pmnet"`` (the shipped ``pretrained:ds_pmnet``)."""
+    import numpy as np
+
+    from ds_pmnet_jax import checkpoints
+    from ds_pmnet_jax.models.patchmatchnet import PatchmatchNetConfig, params_from_state_dict
+
+    if name == "patchmatchnet":
+        with np.load(REFERENCE / "model_000007_weights.npz") as f:
+            return params_from_state_dict({k: f[k] for k in f.files}), PatchmatchNetConfig()
+    return checkpoints.load_variables(checkpoints.resolve("pretrained:ds_pmnet"))
 
 
 def model_gflop(model_config, variables, args) -> float:

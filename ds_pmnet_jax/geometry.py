@@ -170,6 +170,26 @@ def t_to_depth(t: Array, depth_min: Array, depth_max: Array, *, xnp=None) -> Arr
 # ---------------------------------------------------------------------------------------------
 
 
+def _bilinear_taps(x: Array, y: Array, height: int, width: int, dtype, xnp) -> list[tuple[Array, Array]]:
+    """The four bilinear taps of the points ``(x, y)`` on a ``height x width`` grid: each tap's
+    flat pixel index (clipped into the image) and its weight (0 where the tap is outside)."""
+    x0 = xnp.floor(x)
+    y0 = xnp.floor(y)
+    wx1 = x - x0
+    wy1 = y - y0
+    x0i = x0.astype(np.int32)
+    y0i = y0.astype(np.int32)
+    taps = []
+    for dy, wy in ((0, 1.0 - wy1), (1, wy1)):
+        for dx, wx in ((0, 1.0 - wx1), (1, wx1)):
+            xi = x0i + dx
+            yi = y0i + dy
+            ok = (xi >= 0) & (xi <= width - 1) & (yi >= 0) & (yi <= height - 1)
+            index = xnp.clip(yi, 0, height - 1) * width + xnp.clip(xi, 0, width - 1)
+            taps.append((index, xnp.where(ok, wx * wy, 0.0).astype(dtype)))
+    return taps
+
+
 def bilinear_sample(
     image: Array, coords: Array, *, padding: str = "zeros", xnp=None
 ) -> tuple[Array, Array]:
@@ -196,27 +216,13 @@ def bilinear_sample(
         y = xnp.clip(y, 0.0, height - 1.0)
     elif padding != "zeros":
         raise ValueError(f"padding must be 'zeros' or 'border', got {padding!r}")
-    x0 = xnp.floor(x)
-    y0 = xnp.floor(y)
-    wx1 = x - x0
-    wy1 = y - y0
-    wx0 = 1.0 - wx1
-    wy0 = 1.0 - wy1
-    x0i = x0.astype(np.int32)
-    y0i = y0.astype(np.int32)
     # Gathering whole channel rows of the flattened image by one clipped index: a gather on
     # one axis, which XLA:CPU runs faster than indexing [row, col].
     flat = image.reshape((height * width,) + image.shape[2:])
     out = 0.0
-    for dy, wy in ((0, wy0), (1, wy1)):
-        for dx, wx in ((0, wx0), (1, wx1)):
-            xi = x0i + dx
-            yi = y0i + dy
-            ok = (xi >= 0) & (xi <= width - 1) & (yi >= 0) & (yi <= height - 1)
-            index = xnp.clip(yi, 0, height - 1) * width + xnp.clip(xi, 0, width - 1)
-            tap = flat[index] if xnp is np else flat.at[index].get(mode="promise_in_bounds")
-            w = xnp.where(ok, wx * wy, 0.0).astype(image.dtype)
-            out = out + tap * w[..., None]
+    for index, w in _bilinear_taps(x, y, height, width, image.dtype, xnp):
+        tap = flat[index] if xnp is np else flat.at[index].get(mode="promise_in_bounds")
+        out = out + tap * w[..., None]
     return out, inside
 
 
@@ -232,23 +238,10 @@ def bilinear_sample_planes(image: Array, coords: Array) -> tuple[list[Array], Ar
     batch, height, width, channels = image.shape
     x, y = coords[..., 0], coords[..., 1]
     inside = (x >= 0) & (x <= width - 1) & (y >= 0) & (y <= height - 1)
-    x0 = jnp.floor(x)
-    y0 = jnp.floor(y)
-    wx1 = x - x0
-    wy1 = y - y0
-    x0i = x0.astype(jnp.int32)
-    y0i = y0.astype(jnp.int32)
     planes = jnp.moveaxis(image, -1, 1).reshape(batch, channels, height * width)
-    lead = coords.shape[1:-1]
-    flat_index = jnp.arange(batch, dtype=jnp.int32).reshape((batch,) + (1,) * len(lead)) * (height * width)
-    taps = []
-    for dy, wy in ((0, 1.0 - wy1), (1, wy1)):
-        for dx, wx in ((0, 1.0 - wx1), (1, wx1)):
-            xi = x0i + dx
-            yi = y0i + dy
-            ok = (xi >= 0) & (xi <= width - 1) & (yi >= 0) & (yi <= height - 1)
-            index = flat_index + jnp.clip(yi, 0, height - 1) * width + jnp.clip(xi, 0, width - 1)
-            taps.append((index, jnp.where(ok, wx * wy, 0.0).astype(image.dtype)))
+    # The batch's planes are flattened into one: offset each batch element's indices.
+    offset = jnp.arange(batch, dtype=jnp.int32).reshape((batch,) + (1,) * (coords.ndim - 2)) * (height * width)
+    taps = [(offset + index, w) for index, w in _bilinear_taps(x, y, height, width, image.dtype, jnp)]
     out = []
     for c in range(channels):
         plane = planes[:, c].reshape(-1)
