@@ -213,11 +213,13 @@ def load_model(name: str) -> tuple:
 
 def model_gflop(model_config, variables, args) -> float:
     """The model's arithmetic in GFLOP: XLA's count (``cost_analysis``) of the forward as traced,
-    before XLA's own rewrites. DS-PMNet is counted with ``regulariser_depth_blocks=(1, 1, 1)``:
-    its inference blocks compute the same function with banded kernels, whose zeros would count."""
+    before XLA's own rewrites, with every scan unrolled (:func:`_unrolled`; XLA counts a loop's
+    body once). DS-PMNet is counted with ``regulariser_depth_blocks=(1, 1, 1)``: its inference
+    blocks compute the same function with banded kernels, whose zeros would count."""
     import dataclasses
 
     import jax
+    from jax.extend import core
 
     from ds_pmnet_jax import inference
     from ds_pmnet_jax.models.ds_pmnet import DSPMNetConfig
@@ -225,7 +227,23 @@ def model_gflop(model_config, variables, args) -> float:
     if isinstance(model_config, DSPMNetConfig):
         model_config = dataclasses.replace(model_config, regulariser_depth_blocks=(1, 1, 1))
     forward = inference.make_predict_fn(model_config, {}).forward
-    return jax.jit(forward).lower(variables, *args).cost_analysis()["flops"] / 1e9
+    closed = _unrolled(jax.make_jaxpr(forward)(variables, *args))
+    flat = jax.tree.leaves((variables, *args))
+    return jax.jit(core.jaxpr_as_fun(closed)).lower(*flat).cost_analysis()["flops"] / 1e9
+
+
+def _unrolled(closed):
+    """``closed`` (a ClosedJaxpr) with every ``scan``, nested ones included, fully unrolled:
+    the same function, lowered without loops."""
+    from jax.extend import core
+
+    eqns = []
+    for eqn in closed.jaxpr.eqns:
+        params = {k: _unrolled(v) if isinstance(v, core.ClosedJaxpr) else v for k, v in eqn.params.items()}
+        if eqn.primitive.name == "scan":
+            params["unroll"] = params["length"]
+        eqns.append(eqn.replace(params=params))
+    return closed.replace(jaxpr=closed.jaxpr.replace(eqns=eqns))
 
 
 # ---------------------------------------------------------------------------------------------

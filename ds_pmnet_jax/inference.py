@@ -141,13 +141,16 @@ class _Model:
 # One entry per model config type. The XLA options differ by model because the two forwards are
 # different work: the port's is elementwise and gather work on full cost volumes, which
 # YNNPACK's fusions run slowly and which the concurrency-optimised scheduler keeps live several
-# volumes at a time; DS-PMNet's forward was laid out (one view at a time, row windows) under
-# XLA's defaults, and the memory-minimising scheduler gives it more temporaries, not fewer.
-# benchmarks/bench_vs_official.py measures both settings (its ``*_xla_defaults`` models).
+# volumes at a time; XLA's MLIR fusion emitters hold far more memory while they compile it than
+# the classic loop emitters do, and their loops are no faster on it. DS-PMNet's forward was
+# laid out (one view at a time, row windows) under XLA's defaults, and the memory-minimising
+# scheduler gives it more temporaries, not fewer. benchmarks/bench_vs_official.py measures
+# both settings (its ``*_xla_defaults`` models).
 _MODELS = {
     "PatchmatchNetConfig": _Model(_patchmatchnet_forward, ("depth", "confidence"),
                                   {"xla_cpu_experimental_ynn_fusion_type": "",
-                                   "xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED"}),
+                                   "xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED",
+                                   "xla_cpu_use_fusion_emitters": False}),
     "DSPMNetConfig": _Model(_ds_pmnet_forward, ("depth", "confidence", "uncertainty", "flow"), {}),
 }
 # Each model's own XLA options, by config type name (a view of _MODELS; compile options apply

@@ -58,9 +58,11 @@ def test_exported_model_runs_without_flax_and_equals_model_apply(name, tmp_path)
     variables, model_config = checkpoints.load_variables(checkpoints.resolve(f"pretrained:{name}"))
     assert signature["compiler_options"] == inference.MODEL_COMPILER_OPTIONS[type(model_config).__name__]
     # jax.random.key(7)'s data is [0, 7]: the runner's key. Jitted, as a user runs the model
-    # (op by op, most of the time goes to compiling single operations).
+    # (op by op, most of the time goes to compiling single operations), with the export's
+    # compile options, so XLA compiles the same program to the same loops.
     model = build_model(model_config)
-    want = jax.jit(lambda v, *a: model.apply(v, *a, key=jax.random.key(7)))(variables, *inputs.values())
+    want = jax.jit(lambda v, *a: model.apply(v, *a, key=jax.random.key(7)),
+                   compiler_options=signature["compiler_options"] or None)(variables, *inputs.values())
     for k in got.files:
         np.testing.assert_allclose(got[k], np.asarray(want[k]), rtol=1e-5, atol=1e-5, err_msg=k)
     assert np.all(got["depth"] > 0)

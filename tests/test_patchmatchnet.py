@@ -315,6 +315,41 @@ def test_jit_traces_once_and_key_path_is_the_documented_draw(run_160, variables)
     assert not np.allclose(np.asarray(other["depth"]), np.asarray(by_key["depth"]))
 
 
+@pytest.mark.slow
+def test_inference_scans_compute_the_unrolled_forward_in_less_memory(variables):
+    """``inference_scans`` (the default) against ``False``, the form training computes: the same
+    outputs, from a program with loops and a smaller temporary buffer."""
+    rec = _npz("scan24_view00_160x120_intermediates.npz")
+    inputs = _inputs(rec, k_scale=0.2)
+    outs, temps, loops = {}, {}, {}
+    for scans in (True, False):
+        model = PatchmatchNet(PatchmatchNetConfig(inference_scans=scans))
+        compiled = jax.jit(lambda v, *a, model=model: model.apply(v, *a, rand_init=rec["rand_000"])).lower(
+            variables, *inputs).compile()
+        temps[scans] = compiled.memory_analysis().temp_size_in_bytes
+        loops[scans] = compiled.as_text().count(" while(")
+        outs[scans] = jax.tree_util.tree_map(np.asarray, compiled(variables, *inputs))
+    print(f"\ntemp buffer: {temps[True] / 2**20:.1f} MiB with the scans, {temps[False] / 2**20:.1f} MiB unrolled; "
+          f"while loops {loops[True]} / {loops[False]}")
+    assert loops[True] >= loops[False] + 1 + 5 + 5  # features, 5 iterations' views, their nets
+    assert temps[True] < 0.8 * temps[False]
+    # The same function in another order of float32 sums; each iteration starts from the last
+    # one's depths, so a rounding difference grows a little from stage to stage.
+    diffs = {"view_weights": np.abs(outs[True]["view_weights"] - outs[False]["view_weights"]).max(),
+             "prob": np.abs(outs[True]["prob"] - outs[False]["prob"]).max(),
+             "confidence (mean)": np.abs(outs[True]["confidence"] - outs[False]["confidence"]).mean(),
+             # The window moves where the truncated expected index flips (at integer indices).
+             "confidence (share > 1e-3)": (np.abs(outs[True]["confidence"] - outs[False]["confidence"]) > 1e-3).mean()}
+    for stage, depths in outs[False]["depths"].items():
+        for k, (ours, unrolled) in enumerate(zip(outs[True]["depths"][stage], depths)):
+            diffs[f"{stage} it{k + 1} depth (rel)"] = (np.abs(ours - unrolled) / unrolled).max()
+    diffs["depth (rel)"] = (np.abs(outs[True]["depth"] - outs[False]["depth"]) / outs[False]["depth"]).max()
+    print({k: f"{v:.2g}" for k, v in diffs.items()})
+    assert diffs["view_weights"] < 1e-5
+    assert diffs["prob"] < 2e-3 and diffs["confidence (mean)"] < 1e-4 and diffs["confidence (share > 1e-3)"] < 1e-3
+    assert all(v < 1e-4 for k, v in diffs.items() if k.endswith("(rel)"))
+
+
 # --- full-size parity ---------------------------------------------------------------------------
 
 

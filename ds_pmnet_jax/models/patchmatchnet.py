@@ -48,7 +48,7 @@ import numpy as np
 from ds_pmnet_jax import costs, geometry, samplers
 from ds_pmnet_jax.layers import ConvBnReLU, ConvTranspose2d, batch_norm, conv, pointwise_chain
 from ds_pmnet_jax.models.inputs import placeholder_inputs
-from ds_pmnet_jax.modules.features import FeaturePyramid
+from ds_pmnet_jax.modules.features import FeaturePyramid, features_per_view
 
 STAGES = (3, 2, 1)  # coarse to fine; stage s is at 1 / 2**s of the input
 FEATURE_CHANNELS = {3: 64, 2: 32, 1: 16}
@@ -77,6 +77,12 @@ class PatchmatchNetConfig:
       official_sampling: reproduce the official align_corners mismatch of the propagation /
         evaluation grids (positions ``x * W / (W - 1) - 0.5``, border clamp). ``False`` reads
         the neighbours at the intended pixel positions (not what the weights were trained with).
+      inference_scans: in inference, run the feature net one view at a time, scan over the
+        source views after the first, and run the 1x1x1 weight / similarity nets one hypothesis
+        (or neighbour) slice at a time: the same function with one copy of each program and
+        one view's or slice's activations, so less memory while compiling and while running.
+        ``False`` computes them as training does, all at once (XLA's cost analysis counts a
+        scan's body once, so the benchmarks count the arithmetic with False).
     """
 
     iterations: tuple[int, int, int] = (2, 2, 1)
@@ -88,6 +94,7 @@ class PatchmatchNetConfig:
     groups: tuple[int, int, int] = (8, 8, 4)
     num_init: int = 48
     official_sampling: bool = True
+    inference_scans: bool = True
 
     def __post_init__(self):
         for field in ("iterations", "num_sample", "interval_scale", "propagation_range",
@@ -233,22 +240,37 @@ class FeatureNet(FeaturePyramid):
         return {3: coarse, 2: mid, 1: fine}
 
 
-def _pointwise_chain(x: jax.Array, head: str, train: bool) -> jax.Array:
+def _pointwise_chain(module: nn.Module, x: jax.Array, head: str, train: bool, sliced: bool) -> jax.Array:
     """1x1x1 Conv3d G->16->8 (BN, ReLU) -> 1 (with bias): ``[B, D, h, w, G] -> [B, D, h, w]``.
 
-    Called inside a compact method, so ``conv0``, ``conv1`` and ``head`` belong to the caller.
+    Called inside a compact method of ``module``, so ``conv0``, ``conv1`` and ``head`` belong to
+    it. With ``sliced`` (inference only), the layers are scanned over the D (or neighbour)
+    slices with the same variables: the 16- and 8-channel activations then exist for one
+    slice, where at stage 1 they were the largest buffers of the forward.
     """
-    x = pointwise_chain(x, (16, 8), ("conv0", "conv1"), train)
-    return conv(1, 1, ndim=3, padding=0, name=head)(x)[..., 0]
+
+    def chain(mdl: nn.Module, x: jax.Array) -> jax.Array:
+        del mdl  # the layers below are created in its scope
+        x = pointwise_chain(x, (16, 8), ("conv0", "conv1"), train)
+        return conv(1, 1, ndim=3, padding=0, name=head)(x)[..., 0]
+
+    if train or not sliced:
+        return chain(module, x)
+    scan = nn.scan(lambda mdl, carry, xs: (carry, chain(mdl, xs[:, None])[:, 0]),
+                   variable_broadcast=("params", "batch_stats"), split_rngs={"params": False},
+                   in_axes=1, out_axes=1)
+    return scan(module, None, x)[1]
 
 
 class PixelwiseNet(nn.Module):
     """Pixel-wise view weight of one source view: ``[B, D, h, w, G] -> [B, h, w]``
-    (max over D of the sigmoid)."""
+    (max over D of the sigmoid). ``sliced``: see :func:`_pointwise_chain`."""
+
+    sliced: bool = True
 
     @nn.compact
     def __call__(self, similarity: jax.Array, train: bool = False) -> jax.Array:
-        return jnp.max(jax.nn.sigmoid(_pointwise_chain(similarity, "conv2", train)), axis=1)
+        return jnp.max(jax.nn.sigmoid(_pointwise_chain(self, similarity, "conv2", train, self.sliced)), axis=1)
 
 
 class SimilarityNet(nn.Module):
@@ -256,11 +278,14 @@ class SimilarityNet(nn.Module):
 
     ``cost [B, D, h, w, G]``, ``positions [B, M, h, w, 2]``, ``weight [B, D, M, h, w]``
     -> ``[B, D, h, w]``: the per-hypothesis score read at the neighbours, weighted and summed.
+    ``sliced``: see :func:`_pointwise_chain`.
     """
+
+    sliced: bool = True
 
     @nn.compact
     def __call__(self, cost: jax.Array, positions: jax.Array, weight: jax.Array, train: bool = False):
-        score = _pointwise_chain(cost, "similarity", train)  # [B, D, h, w]
+        score = _pointwise_chain(self, cost, "similarity", train, self.sliced)  # [B, D, h, w]
         at_neighbours = samplers.read_at(score.transpose(0, 2, 3, 1), positions)  # [B, M, h, w, D]
         return jnp.sum(at_neighbours.transpose(0, 4, 1, 2, 3) * weight, axis=2)
 
@@ -269,17 +294,18 @@ class FeatureWeightNet(nn.Module):
     """Feature-similarity weight of each evaluation neighbour: ``[B, M, h, w]`` in (0, 1).
 
     ``ref_feature [B, h, w, C]`` is read at ``positions [B, M, h, w, 2]`` and correlated
-    group-wise with the centre feature.
+    group-wise with the centre feature. ``sliced``: see :func:`_pointwise_chain`.
     """
 
     groups: int
+    sliced: bool = True
 
     @nn.compact
     def __call__(self, ref_feature: jax.Array, positions: jax.Array, train: bool = False) -> jax.Array:
         ref_feature = jax.lax.stop_gradient(ref_feature)
         at_neighbours = samplers.read_at(ref_feature, positions)  # [B, M, h, w, C]
         corr = costs.groupwise_correlation(ref_feature[:, None], at_neighbours, self.groups)  # [B, M, h, w, G]
-        return jax.nn.sigmoid(_pointwise_chain(corr, "similarity", train))
+        return jax.nn.sigmoid(_pointwise_chain(self, corr, "similarity", train, self.sliced))
 
 
 def depth_weight(
@@ -303,11 +329,12 @@ class Evaluation(nn.Module):
     """Matching cost, view weights and aggregated scores (official ``Evaluation``)."""
 
     pixel_wise: bool
+    sliced: bool = True
 
     def setup(self):
         if self.pixel_wise:
-            self.pixel_wise_net = PixelwiseNet()
-        self.similarity_net = SimilarityNet()
+            self.pixel_wise_net = PixelwiseNet(self.sliced)
+        self.similarity_net = SimilarityNet(self.sliced)
 
     def view_weight(self, similarity: jax.Array, train: bool = False) -> jax.Array:
         """``[B, D, h, w, G] -> [B, h, w]``."""
@@ -344,8 +371,8 @@ class PatchMatchStage(nn.Module):
                                    kernel_init=nn.initializers.zeros)
         self.eval_conv = conv(2 * self._cfg("evaluate_neighbors"), 3, padding=dilation, dilation=dilation,
                               kernel_init=nn.initializers.zeros)
-        self.feature_weight_net = FeatureWeightNet(self._cfg("groups"))
-        self.evaluation = Evaluation(pixel_wise=self.stage == 3)
+        self.feature_weight_net = FeatureWeightNet(self._cfg("groups"), self.config.inference_scans)
+        self.evaluation = Evaluation(pixel_wise=self.stage == 3, sliced=self.config.inference_scans)
 
     def __call__(
         self,
@@ -450,19 +477,39 @@ class PatchMatchStage(nn.Module):
         """View-weighted group-wise correlation ``[B, D, h, w, G]`` and the view weights used
         (computed here when ``view_weights`` is None), ``[B, h, w, S]``."""
         hyp = jax.lax.stop_gradient(hyp)  # the official warp grid is built under no_grad
-        carry, used = (0.0, 0.0), []
-        # Unrolled, as in the official code, where DS-PMNet's matcher scans: a scan would sum the
-        # views' gradients in another order, and the parity with the recordings is for this form.
-        for v in range(src_features.shape[1]):
+        groups = self._cfg("groups")
 
-            def view_weight(similarity, v=v):  # [B, D, h, w, G] -> [B, h, w]
+        def add_view(mdl, carry, xs):
+            src_feature, K_s, E_s, stored = xs
+
+            def view_weight(similarity):  # [B, D, h, w, G] -> [B, h, w]
                 if view_weights is None:
-                    return self.evaluation.view_weight(similarity, train), None
-                return view_weights[..., v], None
+                    return mdl.evaluation.view_weight(similarity, train), None
+                return stored, None
 
-            carry, (vw, _) = costs.add_weighted_view(carry, ref_feature, src_features[:, v], hyp, K_ref, E_ref,
-                                                     K_src[:, v], E_src[:, v], self._cfg("groups"), view_weight)
-            used.append(vw)
+            carry, (vw, _) = costs.add_weighted_view(carry, ref_feature, src_feature, hyp, K_ref, E_ref, K_s, E_s,
+                                                     groups, view_weight)
+            return carry, vw
+
+        views = src_features.shape[1]
+        stored = view_weights if view_weights is not None else jnp.zeros((views,), hyp.dtype)  # a placeholder
+        per_view = [(src_features[:, v], K_src[:, v], E_src[:, v], stored[..., v]) for v in range(views)]
+        # The first view starts from a scalar carry, so no zero volume is stored.
+        carry, vw = add_view(self, (0.0, 0.0), per_view[0])
+        used = [vw]
+        if train or not self.config.inference_scans:
+            # Unrolled, as in the official code: a scan would sum the views' gradients in another
+            # order, and the parity with the recordings is for this form.
+            for xs in per_view[1:]:
+                carry, vw = add_view(self, carry, xs)
+                used.append(vw)
+        elif views > 1:
+            # Inference scans the other views: XLA then holds one view's volumes at a time,
+            # where the unrolled views' volumes overlapped.
+            rest = jax.tree.map(lambda *a: jnp.stack(a, axis=0), *per_view[1:])
+            scan = nn.scan(add_view, variable_broadcast=("params", "batch_stats"), split_rngs={"params": False})
+            carry, rest_vw = scan(self, carry, rest)
+            used += [rest_vw[i] for i in range(views - 1)]
         # No epsilon, as in the paper code (HEAD adds 1e-5).
         return costs.weighted_view_mean(carry, 0.0), jnp.stack(used, axis=-1)
 
@@ -528,13 +575,7 @@ class PatchmatchNet(nn.Module):
 
     config: PatchmatchNetConfig = PatchmatchNetConfig()
 
-    def setup(self):
-        self.feature = FeatureNet()
-        self.patchmatch_3 = PatchMatchStage(3, self.config)
-        self.patchmatch_2 = PatchMatchStage(2, self.config)
-        self.patchmatch_1 = PatchMatchStage(1, self.config)
-        self.upsample_net = Refinement()
-
+    @nn.compact
     def __call__(
         self,
         images: jax.Array,
@@ -574,13 +615,20 @@ class PatchmatchNet(nn.Module):
 
         if train:
             # The official net runs FeatureNet once per view, so BatchNorm sees one view at a time.
-            per_view = [self.feature(images[:, v], train) for v in range(views)]
+            feature_net = FeatureNet(name="feature")
+            per_view = [feature_net(images[:, v], train) for v in range(views)]
             features = {s: jnp.stack([f[s] for f in per_view], axis=1) for s in STAGES}
+        elif self.config.inference_scans:
+            # The same function, one view at a time (the same variables): the full-resolution
+            # activations exist for one view, and the stored pyramid is the scan's output, which
+            # XLA cannot fuse into the stages' reads (it kept their inputs alive until stage 1).
+            levels = features_per_view(FeatureNet.channels, images, name="feature")
+            features = dict(zip(STAGES, levels))
         else:
-            flat = self.feature(images.reshape((batch * views, height, width, 3)), train)
+            flat = FeatureNet(name="feature")(images.reshape((batch * views, height, width, 3)), train)
             features = {s: f.reshape((batch, views) + f.shape[1:]) for s, f in flat.items()}
 
-        stages = {3: self.patchmatch_3, 2: self.patchmatch_2, 1: self.patchmatch_1}
+        stages = {s: PatchMatchStage(s, self.config, name=f"patchmatch_{s}") for s in STAGES}
         depth, view_weights = None, None
         out: dict = {"depths": {}}
         intermediates: dict = {}
@@ -603,7 +651,7 @@ class PatchmatchNet(nn.Module):
                 view_weights = samplers.upsample_nearest(view_weights)
             prob = result["prob"]
 
-        out["depth"] = self.upsample_net(images[:, 0], depth, depth_min, depth_max, train)
+        out["depth"] = Refinement(name="upsample_net")(images[:, 0], depth, depth_min, depth_max, train)
         out["confidence"] = samplers.upsample_nearest(photometric_confidence(prob))
         out["prob"] = prob
         if return_intermediates:
