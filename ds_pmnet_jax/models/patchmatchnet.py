@@ -80,9 +80,8 @@ class PatchmatchNetConfig:
       inference_scans: in inference, run the feature net one view at a time, scan over the
         source views after the first, and run the 1x1x1 weight / similarity nets one hypothesis
         (or neighbour) slice at a time: the same function with one copy of each program and
-        one view's or slice's activations, so less memory while compiling and while running.
-        ``False`` computes them as training does, all at once (XLA's cost analysis counts a
-        scan's body once, so the benchmarks count the arithmetic with False).
+        one view's or slice's activations, so less memory while running. ``False`` computes
+        them all at once, as training does.
     """
 
     iterations: tuple[int, int, int] = (2, 2, 1)
