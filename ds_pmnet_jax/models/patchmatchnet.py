@@ -248,14 +248,13 @@ def _pointwise_chain(module: nn.Module, x: jax.Array, head: str, train: bool, sl
     slice, where at stage 1 they were the largest buffers of the forward.
     """
 
-    def chain(mdl: nn.Module, x: jax.Array) -> jax.Array:
-        del mdl  # the layers below are created in its scope
+    def chain(x: jax.Array) -> jax.Array:  # its layers belong to the module being run
         x = pointwise_chain(x, (16, 8), ("conv0", "conv1"), train)
         return conv(1, 1, ndim=3, padding=0, name=head)(x)[..., 0]
 
     if train or not sliced:
-        return chain(module, x)
-    scan = nn.scan(lambda mdl, carry, xs: (carry, chain(mdl, xs[:, None])[:, 0]),
+        return chain(x)
+    scan = nn.scan(lambda mdl, carry, xs: (carry, chain(xs[:, None])[:, 0]),
                    variable_broadcast=("params", "batch_stats"), split_rngs={"params": False},
                    in_axes=1, out_axes=1)
     return scan(module, None, x)[1]
