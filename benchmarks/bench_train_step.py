@@ -17,7 +17,9 @@ CPU time below ``--min-cpu-share`` of the machine's busy time) is repeated, and 
 discarded runs is printed.
 
 ``--profile N`` traces a few steps with ``jax.profiler`` and prints the N XLA operations that
-took the most time, each with the source line and the Flax module path it came from.
+took the most time, each with the source line and the Flax module path it came from, then the
+time of every operation totalled by pass (forward or backward) and module (``--profile-depth``
+levels of the path: ``matcher4/views``, say).
 """
 
 from __future__ import annotations
@@ -81,7 +83,27 @@ def _profile_table(trace_dir: str, hlo_text: str, top: int) -> list[dict]:
             rows.append({"op": name, "ms": ns / 1e6, "count": count, "op_name": m.get("op_name", ""),
                          "source": f"{m.get('source_file', '?').split('/')[-1]}:{m.get('source_line', '?')}"})
     rows.sort(key=lambda r: -r["ms"])
-    return rows[:top]
+    return rows[:top] if top else rows
+
+
+def _profile_groups(rows: list[dict], depth: int) -> list[dict]:
+    """Total time of the profiled operations by pass and by module: ``backward`` where the op
+    came from JAX's transpose of the forward (its name holds ``transpose(``), and the first
+    ``depth`` components of its Flax module path (without the primitive, the jit, jvp and
+    transpose wrappers, the model's own name, Flax's ``closed_call`` and jnp's jitted helpers),
+    largest first."""
+    import re
+
+    totals: dict[tuple[str, str], float] = {}
+    for r in rows:
+        name = r["op_name"]
+        stage = "backward" if "transpose(" in name else "forward"
+        # The last component is the primitive; jnp's own jitted helpers (jit(_take)) are no modules.
+        parts = [p for p in re.sub(r"\w+\(|\)", "", name).split("/")[:-1]
+                 if p and p not in ("step", "closed_call", "sort") and not p[:1].isupper() and not p.startswith("_")]
+        key = (stage, "/".join(parts[:depth]) or "(top level)")
+        totals[key] = totals.get(key, 0.0) + r["ms"]
+    return [{"pass": k[0], "module": k[1], "ms": v} for k, v in sorted(totals.items(), key=lambda kv: -kv[1])]
 
 
 def child(args) -> dict:
@@ -134,7 +156,10 @@ def child(args) -> dict:
             jax.block_until_ready(metrics)
         hlo = compiled.as_text()
         (trace_dir / "step.hlo.txt").write_text(hlo)  # to read a fusion's body by its name
-        out["profile"] = _profile_table(str(trace_dir), hlo, args.profile)
+        rows = _profile_table(str(trace_dir), hlo, 0)
+        out["profile"] = rows[:args.profile]
+        out["profile_groups"] = _profile_groups(rows, args.profile_depth)
+        out["profile_total_ms"] = sum(r["ms"] for r in rows)
     del jnp
     return out
 
@@ -142,7 +167,8 @@ def child(args) -> dict:
 def run_child(tree: str, config: str, overrides: list[str], ns) -> dict:
     cmd = [sys.executable, __file__, "--child", "--tree", tree, "--config", config, "--runs", str(ns.runs),
            "--batch", ns.batch]
-    cmd += ["--profile", str(ns.profile), "--profile-dir", ns.profile_dir] if ns.profile else []
+    cmd += (["--profile", str(ns.profile), "--profile-dir", ns.profile_dir, "--profile-depth", str(ns.profile_depth)]
+            if ns.profile else [])
     cmd += ["--cache"] if ns.cache else []
     cmd += [f"--override={o}" for o in overrides]
     env = dict(os.environ, PYTHONPATH=tree)
@@ -177,6 +203,8 @@ def main(argv=None) -> int:
     p.add_argument("--rounds", type=int, default=1,
                    help="measure every run this many times, alternating them (the table gives the median)")
     p.add_argument("--profile", type=int, default=0, help="print the N costliest XLA operations")
+    p.add_argument("--profile-depth", type=int, default=2,
+                   help="with --profile, also total the time by pass and by this many module path levels")
     p.add_argument("--profile-dir", default="/tmp/ds_pmnet_step_trace")
     p.add_argument("--cache", action="store_true", help="use the persistent compilation cache")
     p.add_argument("--attempts", type=int, default=3)
@@ -244,6 +272,11 @@ def main(argv=None) -> int:
             print(f"\n{r['label']}: the costliest XLA operations over 2 steps ({total:.0f} ms in these)")
             for x in r["profile"]:
                 print(f"{x['ms']:9.1f} ms {x['count']:4d}x  {x['op'][:28]:28s} {x['source']:26s} {x['op_name'][-90:]}")
+            print(f"\n{r['label']}: every profiled operation over 2 steps ({r['profile_total_ms']:.0f} ms), by pass "
+                  f"and module (the first {ns.profile_depth} levels of its path)")
+            for x in r["profile_groups"][:ns.profile]:
+                share = x["ms"] / r["profile_total_ms"]
+                print(f"{x['ms']:9.1f} ms {share:6.1%}  {x['pass']:8s} {x['module']}")
     if ns.json:
         pathlib.Path(ns.json).write_text(json.dumps({"cpu": runtime.cpu_description(), "runs": results}, indent=1))
     return 0
