@@ -54,7 +54,7 @@ def _profile(compiled, args: tuple, top: int) -> dict:
     with tempfile.TemporaryDirectory(prefix="bench_ds_pmnet_trace_") as trace_dir:
         with jax.profiler.trace(trace_dir):
             jax.block_until_ready(compiled(*args))
-        ops = bench_train_step._profile_table(trace_dir, compiled.as_text(), 10**9)
+        ops = bench_train_step._profile_table(trace_dir, compiled.as_text())
     modules = collections.Counter()
     for op in ops:
         parts = [x for x in op["op_name"].split("/") if x and not x.startswith("jit(")]

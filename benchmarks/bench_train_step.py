@@ -55,8 +55,9 @@ def _batch(cfg):
     return {k: np.stack([s[k] for s in samples]) for k in training.BATCH_KEYS}
 
 
-def _profile_table(trace_dir: str, hlo_text: str, top: int) -> list[dict]:
-    """The ``top`` XLA operations by total time in the trace, with their HLO metadata."""
+def _profile_table(trace_dir: str, hlo_text: str, top: int | None = None) -> list[dict]:
+    """The ``top`` XLA operations (all of them when None) by total time in the trace, with their
+    HLO metadata."""
     import re
 
     import jax
@@ -83,24 +84,25 @@ def _profile_table(trace_dir: str, hlo_text: str, top: int) -> list[dict]:
             rows.append({"op": name, "ms": ns / 1e6, "count": count, "op_name": m.get("op_name", ""),
                          "source": f"{m.get('source_file', '?').split('/')[-1]}:{m.get('source_line', '?')}"})
     rows.sort(key=lambda r: -r["ms"])
-    return rows[:top] if top else rows
+    return rows if top is None else rows[:top]
 
 
 def _profile_groups(rows: list[dict], depth: int) -> list[dict]:
     """Total time of the profiled operations by pass and by module: ``backward`` where the op
     came from JAX's transpose of the forward (its name holds ``transpose(``), and the first
-    ``depth`` components of its Flax module path (without the primitive, the jit, jvp and
-    transpose wrappers, the model's own name, Flax's ``closed_call`` and jnp's jitted helpers),
-    largest first."""
+    ``depth`` components of its Flax module path (without the primitive, jitted functions, the
+    jvp, transpose and vmap wrappers, the model's own name and Flax's ``closed_call``), largest
+    first."""
     import re
 
     totals: dict[tuple[str, str], float] = {}
     for r in rows:
         name = r["op_name"]
         stage = "backward" if "transpose(" in name else "forward"
-        # The last component is the primitive; jnp's own jitted helpers (jit(_take)) are no modules.
-        parts = [p for p in re.sub(r"\w+\(|\)", "", name).split("/")[:-1]
-                 if p and p not in ("step", "closed_call", "sort") and not p[:1].isupper() and not p.startswith("_")]
+        # Jitted functions (the step, jnp's helpers such as jit(_take)) are no modules, nor is the
+        # last component (the primitive); the other wrappers (jvp, transpose, vmap) enclose modules.
+        path = re.sub(r"\w+\(|\)", "", re.sub(r"jit\([^()]*\)", "", name))
+        parts = [p for p in path.split("/")[:-1] if p and p != "closed_call" and not p[:1].isupper()]
         key = (stage, "/".join(parts[:depth]) or "(top level)")
         totals[key] = totals.get(key, 0.0) + r["ms"]
     return [{"pass": k[0], "module": k[1], "ms": v} for k, v in sorted(totals.items(), key=lambda kv: -kv[1])]
@@ -156,7 +158,7 @@ def child(args) -> dict:
             jax.block_until_ready(metrics)
         hlo = compiled.as_text()
         (trace_dir / "step.hlo.txt").write_text(hlo)  # to read a fusion's body by its name
-        rows = _profile_table(str(trace_dir), hlo, 0)
+        rows = _profile_table(str(trace_dir), hlo)
         out["profile"] = rows[:args.profile]
         out["profile_groups"] = _profile_groups(rows, args.profile_depth)
         out["profile_total_ms"] = sum(r["ms"] for r in rows)
