@@ -183,7 +183,9 @@ class Predictor:
     With ``program_dir`` (a folder), a call for a new input signature first looks there for
     the forward traced and lowered before (``program_cache.load_or_export``, keyed on the model
     config, the options, the signature, the JAX version and this package's source) and runs
-    that, so a later process skips tracing and lowering; it computes what ``fn`` computes.
+    that, so a later process skips tracing and lowering; it computes what ``fn`` computes. After
+    writing a new program it prunes the folder to ``program_max_bytes`` (the programs used least
+    recently go first; None: never).
 
     The first call for an input signature compiles before it runs, and hands the memory the
     compiler freed back to the OS (:func:`runtime.release_freed_memory`), so the process's peak
@@ -202,6 +204,7 @@ class Predictor:
     # "compiling" for a shape that jit's in-memory cache already holds (evaluate.py makes one).
     shapes_seen: set = dataclasses.field(default_factory=set, compare=False, repr=False)
     program_dir: pathlib.Path | None = None
+    program_max_bytes: int | None = None
     # Input signature -> the compiled program this predictor runs for it (fn, or a stored one).
     runs: dict = dataclasses.field(default_factory=dict, compare=False, repr=False)
     # File keys of the programs this predictor read back from program_dir (not traced here).
@@ -225,7 +228,8 @@ class Predictor:
                 f"inference.{type(self.model_config).__name__}",
                 {"model_config": self.model_config, "compiler_options": self.compiler_options}, args)
             if file_key not in STORED_RUNS:
-                exported, loaded = program_cache.load_or_export(self.program_dir, file_key, self.forward, args)
+                exported, loaded = program_cache.load_or_export(self.program_dir, file_key, self.forward, args,
+                                                                max_bytes=self.program_max_bytes)
                 if loaded:
                     self.programs_loaded.add(file_key)
                 STORED_RUNS[file_key] = jax.jit(exported.call, compiler_options=self.compiler_options or None)
@@ -247,7 +251,8 @@ class Predictor:
 
 
 def make_predict_fn(model_config, compiler_options: dict | None = None, *,
-                    program_dir: str | os.PathLike | None = None) -> Predictor:
+                    program_dir: str | os.PathLike | None = None,
+                    program_max_bytes: int | None = None) -> Predictor:
     """The jitted forward of the model that ``model_config`` describes (see :class:`Predictor`).
 
     Dispatches on the config type: ``PatchmatchNetConfig`` (depth, confidence) and
@@ -262,6 +267,8 @@ def make_predict_fn(model_config, compiler_options: dict | None = None, *,
         fails at the first call, naming it.
       program_dir: a folder of traced programs (see :class:`Predictor`), e.g.
         ``runtime.program_cache_dir()``; None traces in every process.
+      program_max_bytes: the size limit of ``program_dir`` (``program_cache.prune``); None:
+        ``runtime.program_cache_max_bytes()`` (``$DS_PMNET_PROGRAMS_MAX_MIB``, default 1 GiB).
     """
     kind = type(model_config).__name__
     if kind not in _MODELS:
@@ -274,7 +281,9 @@ def make_predict_fn(model_config, compiler_options: dict | None = None, *,
     jitted = _jit_forward(model.forward, tuple(sorted(options.items())))
     return Predictor(model_config, model.outputs, functools.partial(jitted, model_config=model_config),
                      functools.partial(model.forward, model_config=model_config), options,
-                     program_dir=None if program_dir is None else pathlib.Path(program_dir))
+                     program_dir=None if program_dir is None else pathlib.Path(program_dir),
+                     program_max_bytes=(None if program_dir is None else runtime.program_cache_max_bytes()
+                                        if program_max_bytes is None else int(program_max_bytes)))
 
 
 @functools.partial(jax.jit, static_argnames=("model_config",))

@@ -8,6 +8,11 @@ shapes and dtypes, the JAX and jaxlib versions, the backend, and a digest of thi
 Python source. Any edit to the package's code, a new JAX, or another config gives another key,
 so a stored program never stands in for a changed one. A file that cannot be read back (a
 killed write, a damaged disk) is traced again and replaced, with a warning that names it.
+
+Because every edit and every new shape adds a file, a folder is kept under a size limit
+(:func:`prune`, run after each new program is written): the programs used least recently go
+first. Reading a program back marks it used (its modification time), so the ones a user runs
+stay. Leftovers of killed writes (``*.partial``) older than :data:`PARTIAL_MAX_AGE_S` go too.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ import json
 import os
 import pathlib
 import tempfile
+import time
 import warnings
 from collections.abc import Callable, Sequence
 
@@ -26,6 +32,9 @@ import jaxlib
 import numpy as np
 
 PACKAGE_DIR = pathlib.Path(__file__).resolve().parent
+SUFFIX = ".jaxexport"
+# A temporary file this old is a killed write's, not one another process is still writing.
+PARTIAL_MAX_AGE_S = 3600.0
 
 
 @functools.cache
@@ -58,21 +67,29 @@ def program_key(name: str, static: dict, args: Sequence) -> str:
     return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:40]
 
 
-def load_or_export(folder: str | os.PathLike, key: str, fn: Callable, args: Sequence) -> tuple[jax.export.Exported,
-                                                                                             bool]:
+def load_or_export(folder: str | os.PathLike, key: str, fn: Callable, args: Sequence, *,
+                   max_bytes: int | None = None) -> tuple[jax.export.Exported, bool]:
     """The program ``fn(*args)`` stored under ``key`` in ``folder``: read back when it is
-    there, else traced, exported and written (atomically: a temporary file renamed).
+    there (and marked used), else traced, exported and written (atomically: a temporary file
+    renamed), after which the folder is pruned to ``max_bytes`` (:func:`prune`; None: never).
 
     Returns ``(exported, loaded)``; ``loaded`` is False when the function was traced now.
     """
     folder = pathlib.Path(folder)
-    path = folder / f"{key}.jaxexport"
-    if path.is_file():
+    path = folder / f"{key}{SUFFIX}"
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:  # not stored yet, or pruned by another process
+        data = None
+    if data is not None:
         try:
-            return jax.export.deserialize(bytearray(path.read_bytes())), True
+            exported = jax.export.deserialize(bytearray(data))
         except Exception as e:  # noqa: BLE001 - any damage means: trace it again
             warnings.warn(f"{path}: a stored program that cannot be read back ({type(e).__name__}: {e}); "
                           "tracing the function again and replacing it", stacklevel=2)
+        else:
+            _mark_used(path)
+            return exported, True
     exported = jax.export.export(jax.jit(fn))(*args)
     folder.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{key}.", suffix=".partial")
@@ -84,4 +101,57 @@ def load_or_export(folder: str | os.PathLike, key: str, fn: Callable, args: Sequ
     except BaseException:
         pathlib.Path(tmp).unlink(missing_ok=True)
         raise
+    if max_bytes is not None:
+        prune(folder, max_bytes, keep=(path.name,))
     return exported, False
+
+
+def _mark_used(path: pathlib.Path) -> None:
+    try:
+        os.utime(path)
+    except OSError:  # a read-only shared cache: its programs still run, they just age
+        pass
+
+
+def prune(folder: str | os.PathLike, max_bytes: int, *, keep: Sequence[str] = (),
+          now: float | None = None) -> list[pathlib.Path]:
+    """Delete the least recently used programs in ``folder`` (oldest modification time first)
+    until the ``*.jaxexport`` files left hold at most ``max_bytes`` bytes, never those named in
+    ``keep`` (file names); and every ``*.partial`` older than :data:`PARTIAL_MAX_AGE_S` seconds
+    (at ``now``, default the current time). Files another process removes meanwhile are skipped.
+
+    Returns the paths deleted.
+    """
+    if max_bytes < 0:
+        raise ValueError(f"max_bytes must be >= 0, got {max_bytes}")
+    folder = pathlib.Path(folder)
+    now = time.time() if now is None else now
+    removed = []
+
+    def stat(path):
+        try:
+            return path.stat()
+        except FileNotFoundError:
+            return None
+
+    def remove(path):
+        try:
+            path.unlink()
+        except FileNotFoundError:
+            return
+        removed.append(path)
+
+    for path in folder.glob("*.partial"):
+        st = stat(path)
+        if st is not None and now - st.st_mtime > PARTIAL_MAX_AGE_S:
+            remove(path)
+    programs = [(st.st_mtime, path.name, st.st_size, path) for path in folder.glob(f"*{SUFFIX}")
+                if (st := stat(path)) is not None]
+    total = sum(size for _, _, size, _ in programs)
+    for _, name, size, path in sorted(programs):
+        if total <= max_bytes:
+            break
+        if name not in keep:
+            remove(path)
+            total -= size
+    return removed

@@ -13,6 +13,8 @@ import jax
 import jax._src.xla_bridge
 
 DEFAULT_CACHE_DIR = pathlib.Path.home() / ".cache" / "ds_pmnet_jax" / "jax_compilation_cache"
+# The size limit of the traced programs' folder (program_cache.prune), in MiB.
+DEFAULT_PROGRAMS_MAX_MIB = 1024
 
 
 def cpu_description(cpuinfo: str | os.PathLike = "/proc/cpuinfo") -> str:
@@ -57,6 +59,21 @@ def program_cache_dir() -> pathlib.Path | None:
     compilation cache that :func:`enable_compilation_cache` turned on; None while it is off."""
     cache_dir = jax.config.jax_compilation_cache_dir
     return pathlib.Path(cache_dir) / "programs" if cache_dir else None
+
+
+def program_cache_max_bytes() -> int:
+    """The size limit of :func:`program_cache_dir` in bytes: ``$DS_PMNET_PROGRAMS_MAX_MIB`` MiB, or
+    :data:`DEFAULT_PROGRAMS_MAX_MIB`. Past it, the programs used least recently are deleted."""
+    text = os.environ.get("DS_PMNET_PROGRAMS_MAX_MIB", "").strip()
+    if not text:
+        return DEFAULT_PROGRAMS_MAX_MIB * 2**20
+    try:
+        mib = float(text)
+    except ValueError:
+        mib = -1.0
+    if not mib >= 0:
+        raise ValueError(f"DS_PMNET_PROGRAMS_MAX_MIB must be a size in MiB (a number >= 0), got {text!r}")
+    return int(mib * 2**20)
 
 
 def release_freed_memory() -> bool:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 
 import jax
 import numpy as np
@@ -139,3 +140,62 @@ def test_a_new_signature_is_compiled_then_the_freed_memory_released_then_run(por
         jax.monitoring.unregister_event_duration_listener(on_event)
     assert first["depth"].shape == (1, 24, 32) and np.isfinite(np.asarray(first["depth"])).all()
     _assert_same(first, second)
+
+
+def test_prune_deletes_the_least_recently_used_programs_until_under_the_limit(tmp_path):
+    def program(name, size, mtime):
+        path = tmp_path / f"{name}{program_cache.SUFFIX}"
+        path.write_bytes(b"x" * size)
+        os.utime(path, (mtime, mtime))
+        return path
+
+    now = 1e6
+    a, b, c, d = program("a", 100, now - 30), program("b", 200, now - 10), program("c", 300, now - 20), \
+        program("d", 400, now - 40)
+    killed, writing = tmp_path / ".k.1.partial", tmp_path / ".k.2.partial"
+    for path, age in ((killed, program_cache.PARTIAL_MAX_AGE_S + 1), (writing, 5.0)):
+        path.write_bytes(b"y" * 50)
+        os.utime(path, (now - age, now - age))
+    # 1000 bytes over a 750 limit: d is the oldest but kept, then a (-> 900) and c (-> 600) go.
+    removed = program_cache.prune(tmp_path, 750, keep=(d.name,), now=now)
+    assert set(removed) == {a, c, killed}
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([b.name, d.name, writing.name])
+    # Under the limit: nothing goes; a limit of 0 leaves only what is kept.
+    assert program_cache.prune(tmp_path, 600, now=now) == []
+    assert program_cache.prune(tmp_path, 0, keep=(b.name,), now=now) == [d]
+    with pytest.raises(ValueError, match="max_bytes"):
+        program_cache.prune(tmp_path, -1)
+
+
+def test_program_cache_limit_comes_from_the_environment(monkeypatch):
+    monkeypatch.delenv("DS_PMNET_PROGRAMS_MAX_MIB", raising=False)
+    assert runtime.program_cache_max_bytes() == runtime.DEFAULT_PROGRAMS_MAX_MIB * 2**20
+    monkeypatch.setenv("DS_PMNET_PROGRAMS_MAX_MIB", "2.5")
+    assert runtime.program_cache_max_bytes() == int(2.5 * 2**20)
+    for bad in ("lots", "-1", "nan"):
+        monkeypatch.setenv("DS_PMNET_PROGRAMS_MAX_MIB", bad)
+        with pytest.raises(ValueError, match="DS_PMNET_PROGRAMS_MAX_MIB"):
+            runtime.program_cache_max_bytes()
+    # Without a program folder the limit is not read (a bad value cannot stop a plain forward).
+    assert inference.make_predict_fn(PatchmatchNetConfig()).program_max_bytes is None
+
+
+def test_a_full_program_folder_keeps_the_programs_used_last(port, tmp_path, monkeypatch):
+    """A predictor prunes its folder after writing a program: with room for one program, the
+    new one stays and the older goes; reading a program back marks it used."""
+    cfg, args, direct = port
+    variables, images, K, E, depth_range, key = args
+    small = (variables, images[:, :, :16, :24], K, E, depth_range, key)
+    monkeypatch.setattr(inference, "STORED_RUNS", {})
+    inference.make_predict_fn(cfg, program_dir=tmp_path)(*args)
+    (full,) = tmp_path.glob(f"*{program_cache.SUFFIX}")
+    os.utime(full, (1.0, 1.0))  # long unused, until read back:
+    monkeypatch.setattr(inference, "STORED_RUNS", {})
+    _assert_same(inference.make_predict_fn(cfg, program_dir=tmp_path)(*args), direct)
+    assert full.stat().st_mtime > 1.0
+    monkeypatch.setattr(inference, "STORED_RUNS", {})
+    limited = inference.make_predict_fn(cfg, program_dir=tmp_path, program_max_bytes=full.stat().st_size)
+    limited(*small)
+    (kept,) = tmp_path.glob(f"*{program_cache.SUFFIX}")
+    assert kept != full and not full.exists()
+    assert np.asarray(limited(*small)["depth"]).shape == (1, 16, 24)
