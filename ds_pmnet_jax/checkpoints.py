@@ -35,9 +35,12 @@ from typing import Any
 
 import jax
 import numpy as np
-import orbax.checkpoint as ocp
 
 from ds_pmnet_jax import config as config_lib
+
+# Orbax is imported inside the functions that read or write its checkpoints: with tensorstore,
+# which it loads, it stays resident for the process's life, and the npz checkpoints (the shipped
+# weights, the official PatchmatchNet's) need neither.
 
 __all__ = ["save_variables", "load_variables", "latest_step", "merge_matching", "summarize_merge", "resolve",
            "pretrained_names", "eval_defaults", "MODEL_CONFIG", "VARIABLES_DIR", "VARIABLES_NPZ", "EVAL_CONFIG",
@@ -187,6 +190,8 @@ def save_variables(path, variables: dict, model_config: Any, *, overwrite: bool 
         tmp.replace(target)
         config_lib.save_json(model_config, path / MODEL_CONFIG)
         return path
+    import orbax.checkpoint as ocp
+
     checkpointer = ocp.StandardCheckpointer()
     checkpointer.save(target, tree, force=overwrite)
     checkpointer.wait_until_finished()
@@ -205,6 +210,8 @@ def _numbered_steps(d: pathlib.Path) -> bool:
 
 def latest_step(directory) -> int | None:
     """The latest committed step of a CheckpointManager ``directory`` (None when it has none)."""
+    import orbax.checkpoint as ocp
+
     manager = ocp.CheckpointManager(
         pathlib.Path(directory).absolute(), options=ocp.CheckpointManagerOptions(read_only=True)
     )
@@ -248,6 +255,8 @@ def _locate(path: pathlib.Path, step: int | None) -> tuple[pathlib.Path, list[pa
 
 
 def _tree_keys(item: pathlib.Path) -> list[str]:
+    import orbax.checkpoint as ocp
+
     try:
         meta = ocp.PyTreeCheckpointer().metadata(item).item_metadata
         return list(meta.tree.keys())
@@ -298,6 +307,8 @@ def load_variables(path, *, step: int | None = None) -> tuple[dict, Any]:
     model_config = _read_model_config(config_folders)
     if item.suffix == ".npz":
         return _npz_tree(item), model_config
+    import orbax.checkpoint as ocp
+
     checkpointer = ocp.PyTreeCheckpointer()
     try:
         item_metadata = checkpointer.metadata(item).item_metadata

@@ -1,9 +1,12 @@
 """Shipped checkpoints: the npz export, ``pretrained:NAME`` resolution and evaluation defaults."""
 
+import subprocess
+import sys
+
 import jax
 import numpy as np
 import pytest
-from conftest import shared_path
+from conftest import REPO_ROOT, shared_path
 
 from ds_pmnet_jax import checkpoints
 from ds_pmnet_jax.evaluate import EvalConfig
@@ -101,3 +104,23 @@ def test_pretrained_patchmatchnet_conversion_is_whole_under_concurrency(tmp_path
         assert proc.returncode == 0, stderr[-3000:]
         assert stdout.split()[-2:] == ["221925", "5"], stdout
     assert sorted(p.name for p in out.parent.iterdir()) == ["patchmatchnet"]
+
+
+def test_npz_weights_load_without_orbax(tmp_path):
+    """The shipped weights (npz) load in a process that never imports Orbax or tensorstore,
+    which would stay resident for its life; an Orbax export still loads, importing it then."""
+    code = (
+        "import sys\n"
+        "from ds_pmnet_jax import checkpoints, inference\n"
+        "variables, cfg = checkpoints.load_variables('pretrained:ds_pmnet')\n"
+        "assert variables['params'], 'no parameters'\n"
+        "print(sorted(m for m in ('orbax', 'tensorstore') if m in sys.modules))\n"
+        f"checkpoints.save_variables({str(tmp_path / 'orbax_export')!r}, variables, cfg)\n"
+        f"again, _ = checkpoints.load_variables({str(tmp_path / 'orbax_export')!r})\n"
+        "import jax, numpy as np\n"
+        "for a, b in zip(jax.tree_util.tree_leaves(again), jax.tree_util.tree_leaves(variables)):\n"
+        "    np.testing.assert_array_equal(a, b)\n"
+        "print(sorted(m for m in ('orbax', 'tensorstore') if m in sys.modules))\n")
+    run = subprocess.run([sys.executable, "-c", code], cwd=REPO_ROOT, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert run.stdout.split("\n")[:2] == ["[]", "['orbax', 'tensorstore']"], run.stdout
