@@ -118,7 +118,8 @@ def prune(folder: str | os.PathLike, max_bytes: int, *, keep: Sequence[str] = ()
     """Delete the least recently used programs in ``folder`` (oldest modification time first)
     until the ``*.jaxexport`` files left hold at most ``max_bytes`` bytes, never those named in
     ``keep`` (file names); and every ``*.partial`` older than :data:`PARTIAL_MAX_AGE_S` seconds
-    (at ``now``, default the current time). Files another process removes meanwhile are skipped.
+    (at ``now``, default the current time). Files that another process removes meanwhile, or
+    that this one may not delete, are skipped.
 
     Returns the paths deleted.
     """
@@ -134,12 +135,15 @@ def prune(folder: str | os.PathLike, max_bytes: int, *, keep: Sequence[str] = ()
         except FileNotFoundError:
             return None
 
-    def remove(path):
+    def remove(path) -> bool:  # whether the file is gone
         try:
             path.unlink()
-        except FileNotFoundError:
-            return
+        except FileNotFoundError:  # removed meanwhile by another process
+            return True
+        except OSError:  # another user's file in a shared cache: leave it
+            return False
         removed.append(path)
+        return True
 
     for path in folder.glob("*.partial"):
         st = stat(path)
@@ -151,7 +155,6 @@ def prune(folder: str | os.PathLike, max_bytes: int, *, keep: Sequence[str] = ()
     for _, name, size, path in sorted(programs):
         if total <= max_bytes:
             break
-        if name not in keep:
-            remove(path)
+        if name not in keep and remove(path):
             total -= size
     return removed

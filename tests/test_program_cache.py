@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import pathlib
 
 import jax
 import numpy as np
@@ -199,3 +200,25 @@ def test_a_full_program_folder_keeps_the_programs_used_last(port, tmp_path, monk
     (kept,) = tmp_path.glob(f"*{program_cache.SUFFIX}")
     assert kept != full and not full.exists()
     assert np.asarray(limited(*small)["depth"]).shape == (1, 16, 24)
+
+
+def test_prune_leaves_a_program_it_may_not_delete_and_goes_on(tmp_path, monkeypatch):
+    """In a cache shared between users a program may be another user's: pruning skips it, does
+    not count it as freed, and deletes the next least recently used one instead."""
+    paths = []
+    for i, size in enumerate((300, 300, 300)):
+        path = tmp_path / f"p{i}{program_cache.SUFFIX}"
+        path.write_bytes(b"x" * size)
+        os.utime(path, (100.0 + i, 100.0 + i))
+        paths.append(path)
+    unlink = pathlib.Path.unlink
+
+    def guarded(self, *a, **k):
+        if self == paths[0]:
+            raise PermissionError(13, "Permission denied", str(self))
+        return unlink(self, *a, **k)
+
+    monkeypatch.setattr(pathlib.Path, "unlink", guarded)
+    # 900 bytes over a 600 limit: p0 (the oldest) cannot go, so p1 goes and 600 are left.
+    assert program_cache.prune(tmp_path, 600, now=200.0) == [paths[1]]
+    assert paths[0].exists() and paths[2].exists()
