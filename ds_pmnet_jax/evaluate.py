@@ -517,9 +517,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--strict", action="store_true",
                    help="exit with status 3 when any view or scene failed (default: 0 unless nothing was processed)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    p.add_argument("--compilation-cache", default=None, metavar="DIR",
-                   help="the persistent compilation cache, so a second run skips most compiling (default: "
-                        "$DS_PMNET_CACHE_DIR or ~/.cache/ds_pmnet_jax/jax_compilation_cache; '' turns it off)")
+    runtime.add_compilation_cache_argument(p)
     p.add_argument("overrides", nargs="*", help="config overrides, dotted.path=value")
     return p
 

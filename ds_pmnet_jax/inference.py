@@ -279,11 +279,14 @@ def make_predict_fn(model_config, compiler_options: dict | None = None, *,
         options = dict(compiler_options)  # the caller's: an unknown one fails at the first call
     model = _MODELS[kind]
     jitted = _jit_forward(model.forward, tuple(sorted(options.items())))
+    if program_dir is None:
+        program_max_bytes = None  # nothing is stored, so no limit is read
+    elif program_max_bytes is None:
+        program_max_bytes = runtime.program_cache_max_bytes()
     return Predictor(model_config, model.outputs, functools.partial(jitted, model_config=model_config),
                      functools.partial(model.forward, model_config=model_config), options,
                      program_dir=None if program_dir is None else pathlib.Path(program_dir),
-                     program_max_bytes=(None if program_dir is None else runtime.program_cache_max_bytes()
-                                        if program_max_bytes is None else int(program_max_bytes)))
+                     program_max_bytes=None if program_max_bytes is None else int(program_max_bytes))
 
 
 @functools.partial(jax.jit, static_argnames=("model_config",))

@@ -93,10 +93,7 @@ def main(argv=None) -> int:
                              f"({', '.join(checkpoints.pretrained_names())})")
     parser.add_argument("--seed", type=int, default=0, help="the scene (and the initialisation key)")
     parser.add_argument("--out", default="outputs/quickstart", help="output folder (default: outputs/quickstart)")
-    parser.add_argument("--compilation-cache", default=None, metavar="DIR",
-                        help="the persistent compilation cache, with the traced forward beside it, so a second run "
-                             "skips most compiling (default: $DS_PMNET_CACHE_DIR or "
-                             "~/.cache/ds_pmnet_jax/jax_compilation_cache; '' turns it off)")
+    runtime.add_compilation_cache_argument(parser)
     args = parser.parse_args(argv)
     runtime.enable_compilation_cache(args.compilation_cache)
     try:

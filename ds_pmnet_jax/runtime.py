@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ctypes
+import math
 import os
 import pathlib
 import subprocess
@@ -54,6 +55,15 @@ def enable_compilation_cache(cache_dir: str | os.PathLike | None = None) -> path
     return path
 
 
+def add_compilation_cache_argument(parser) -> None:
+    """``--compilation-cache DIR`` on an ``argparse`` parser: its value goes to
+    :func:`enable_compilation_cache` (None: the default folder; '': off)."""
+    parser.add_argument("--compilation-cache", default=None, metavar="DIR",
+                        help="the persistent compilation cache, with the traced forward beside it, so a second run "
+                             "skips most compiling (default: $DS_PMNET_CACHE_DIR or "
+                             "~/.cache/ds_pmnet_jax/jax_compilation_cache; '' turns it off)")
+
+
 def program_cache_dir() -> pathlib.Path | None:
     """Where traced programs are kept (``program_cache``): ``programs/`` inside the persistent
     compilation cache that :func:`enable_compilation_cache` turned on; None while it is off."""
@@ -71,7 +81,7 @@ def program_cache_max_bytes() -> int:
         mib = float(text)
     except ValueError:
         mib = -1.0
-    if not mib >= 0:
+    if not 0 <= mib < math.inf:  # NaN and inf too
         raise ValueError(f"DS_PMNET_PROGRAMS_MAX_MIB must be a size in MiB (a number >= 0), got {text!r}")
     return int(mib * 2**20)
 

@@ -68,7 +68,8 @@ def evaluate_model(checkpoint: str, scene, ids, num_views, height=None, width=No
     ``refs``: only these reference ids (their sources still come from ``ids``)."""
     path, _, step = checkpoint.partition("@")
     variables, model_config = checkpoints.load_variables(path, step=int(step) if step else None)
-    predict = inference.make_predict_fn(model_config)
+    # Traced and compiled once per shape: kept beside the persistent compilation cache when it is on.
+    predict = inference.make_predict_fn(model_config, program_dir=runtime.program_cache_dir())
     ds = _dataset(scene, ids, num_views, height, width)
     rows, probs, hits = [], [], []
     for i, (_, ref) in enumerate(ds.items()):
@@ -144,6 +145,7 @@ def main(argv=None) -> int:
     parser.add_argument("--width", type=int, default=None)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", default="")
+    runtime.add_compilation_cache_argument(parser)
     parser.add_argument("--calibration-png", default="",
                         help="reliability diagram of the first DS-PMNet model's P(|z - mu| < R2) (PNG)")
     parser.add_argument("--calibrate-on", default="",
@@ -151,6 +153,7 @@ def main(argv=None) -> int:
                              "each DS-PMNet model's P(|z - mu| < R2) on; it is then scored on --ids")
     args = parser.parse_args(argv)
     quiet.silence_unactionable_warnings()
+    runtime.enable_compilation_cache(args.compilation_cache)
     results: dict[str, list[dict]] = {}
     calibration: dict[str, dict] = {}
     if args.prior_ids:

@@ -1,9 +1,10 @@
 """DS-PMNet: module and model shape contracts, tracing, gradients, ranges, the starting point,
 the cost functions and the loss, against numpy references."""
 
+import dataclasses
 import math
+from types import SimpleNamespace
 
-import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -11,6 +12,7 @@ import optax
 import pytest
 import scipy.ndimage
 import scipy.stats
+from test_eval_memory import _perturb
 
 from ds_pmnet_jax import checkpoints, costs, geometry, samplers
 from ds_pmnet_jax.data import synthetic
@@ -318,13 +320,100 @@ def test_bad_inputs_raise():
 
 
 # ---------------------------------------------------------------------------------------------
-# Compiled behaviour: tracing, ranges, the starting point, gradients
+# Compiled behaviour: tracing, ranges, the starting point, gradients, learning
 # ---------------------------------------------------------------------------------------------
+# Each compile of the four-scale model takes a minute or more on CI's CPU, so the tests below
+# share their compiled functions through two module fixtures: one inference forward per
+# configuration, and one training run per configuration whose first two steps' gradients are kept.
+
+
+@pytest.fixture(scope="module")
+def scene():
+    """The one synthetic scene (64 x 80, 3 views) that every compiled test runs on."""
+    return _batch()
+
+
+@pytest.fixture(scope="module")
+def forward(scene):
+    """``forward(name)``: the jitted inference forward ``(variables, images, K, E, depth_range, key)``
+    of ``CONFIGS[name]``, one per configuration, made on first use; ``forward.traces[name]`` counts
+    how often it was traced."""
+    fns, traces = {}, {}
+
+    def get(name):
+        if name not in fns:
+            model = DSPMNet(CONFIGS[name])
+            traces[name] = 0
+
+            def apply(v, images, K, E, dr, key):
+                traces[name] += 1  # Python runs only while JAX traces
+                return model.apply(v, images, K, E, dr, key=key, train=False)
+
+            fns[name] = jax.jit(apply)
+        return fns[name]
+
+    get.traces = traces
+    return get
+
+
+def _depth_mae(out, b) -> float:
+    """Mean absolute depth error over the valid ground truth, in numpy (float64)."""
+    gt = np.asarray(b["depth_gt"], np.float64)
+    valid = gt > 0
+    return float(np.abs(np.asarray(out["depth"], np.float64) - gt)[valid].mean())
+
+
+@pytest.fixture(scope="module")
+def trained(scene, forward):
+    """``trained(name)``: 100 Adam steps (lr 1e-3) on ``scene`` from a random initialisation of
+    ``CONFIGS[name]``, run on first use. Returns the full-resolution depth MAE before and after,
+    the last loss, and the gradients of steps 0 and 1 (at initialisation, and after one update)."""
+    runs = {}
+
+    def run(name):
+        if name in runs:
+            return runs[name]
+        b = scene
+        cfg = CONFIGS[name]
+        model = DSPMNet(cfg)
+        variables = _init(model, b)
+        units = tuple(cfg.unit(l) for l in range(1, 5))
+        opt = optax.adam(1e-3)
+
+        @jax.jit
+        def step(params, batch_stats, opt_state, key):
+            def loss_fn(p):
+                out, upd = model.apply({"params": p, "batch_stats": batch_stats}, b["images"], b["K"], b["E"],
+                                       b["depth_range"], key=key, train=True, mutable=["batch_stats"])
+                return ds_pmnet_loss(out, b["depth_gt"], b["depth_range"], units=units)[0], upd["batch_stats"]
+            (loss, new_stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+            updates, opt_state = opt.update(grads, opt_state, params)
+            return optax.apply_updates(params, updates), new_stats, opt_state, loss, grads
+
+        fwd = forward(name)
+
+        def mae(params, batch_stats):
+            return _depth_mae(fwd({"params": params, "batch_stats": batch_stats}, b["images"], b["K"], b["E"],
+                                  b["depth_range"], jax.random.key(99)), b)
+
+        params, stats = variables["params"], variables["batch_stats"]
+        opt_state = opt.init(params)
+        before = mae(params, stats)
+        base = jax.random.key(0)
+        grads = []
+        for i in range(100):
+            params, stats, opt_state, loss, g = step(params, stats, opt_state, jax.random.fold_in(base, i))
+            if i < 2:
+                grads.append(jax.device_get(g))
+        runs[name] = SimpleNamespace(before=before, after=mae(params, stats), loss=float(loss), grads=grads)
+        return runs[name]
+
+    return run
 
 
 @pytest.mark.slow
-def test_ranges_starting_point_and_single_trace():
-    b = _batch()
+def test_ranges_starting_point_and_single_trace(scene, forward):
+    b = scene
     dmin, dmax = (float(x) for x in b["depth_range"][0])
     outs = {}
     # The shipped weights (the default config's tree: loading them compiles nothing) with the flow
@@ -335,20 +424,13 @@ def test_ranges_starting_point_and_single_trace():
     for name in ("predictor_coarse", "predictor_residual"):
         pi[name] = jax.tree_util.tree_map(jnp.zeros_like, pi[name])
     for name, cfg in CONFIGS.items():
-        model = DSPMNet(cfg)
         v = variables
         if cfg.propagation == "fixed":  # the same weights minus the Plane Indicator
             v = {c: {k: x for k, x in tree.items() if k != "plane_indicator"} for c, tree in variables.items()}
-
-        chex.clear_trace_counter()  # a new model (and function) per configuration
-
-        @jax.jit
-        @chex.assert_max_traces(n=1)
-        def forward(v, images, K, E, dr, key):
-            return model.apply(v, images, K, E, dr, key=key, train=False)
-
-        out = forward(v, b["images"], b["K"], b["E"], b["depth_range"], jax.random.key(7))
-        forward(v, b["images"] * 0.9, b["K"], b["E"], b["depth_range"], jax.random.key(8))  # no retrace
+        fwd = forward(name)
+        out = fwd(v, b["images"], b["K"], b["E"], b["depth_range"], jax.random.key(7))
+        fwd(v, b["images"] * 0.9, b["K"], b["E"], b["depth_range"], jax.random.key(8))
+        assert forward.traces[name] == 1, name  # new values and keys: no retrace
         outs[name] = out
         for level, hyps in enumerate(out["hypotheses"], start=1):
             h = np.asarray(hyps)
@@ -374,22 +456,33 @@ def test_ranges_starting_point_and_single_trace():
 
 
 @pytest.mark.slow
-def test_every_parameter_gets_a_finite_nonzero_gradient():
-    b = _batch()
+def test_model_with_row_windows_equals_the_untiled_forward(scene, forward):
+    # test_eval_memory checks the row-window matcher alone; here the whole model, against the
+    # forward the test above compiled: at 64 x 80 the default eval_tile_size keeps every
+    # scale's matcher in one window.
+    b = scene
     cfg = CONFIGS["plane_flow+laplace"]
-    model = DSPMNet(cfg)
-    variables = _init(model, b)
-    units = tuple(cfg.unit(l) for l in range(1, 5))
+    sizes = [(64 // 8, 80 // 8), (64 // 4, 80 // 4), (64 // 2, 80 // 2), (64, 80)]
+    assert all(cfg.num_hypotheses(l) * h * w <= cfg.eval_tile_size for l, (h, w) in enumerate(sizes, start=1))
+    args = (b["images"], b["K"], b["E"], b["depth_range"], jax.random.key(2))
+    # The shipped weights (the default config's tree), perturbed.
+    shipped, shipped_cfg = checkpoints.load_variables(checkpoints.resolve("pretrained:ds_pmnet"))
+    assert shipped_cfg == cfg
+    variables = _perturb(shipped)
+    want = forward("plane_flow+laplace")(variables, *args)
+    # 16 hypotheses at scale 4 (64 x 80) and 16 at scale 3 (32 x 40): 6 and 2 row windows.
+    tiled = DSPMNet(dataclasses.replace(cfg, eval_tile_size=15_000))
+    got = jax.jit(lambda v, *a: tiled.apply(v, *a[:4], key=a[4], train=False))(variables, *args)
+    for key in ("depth", "confidence", "uncertainty", "mixture_confidence"):
+        np.testing.assert_allclose(got[key], want[key], atol=1e-4, err_msg=key)
+    assert forward.traces["plane_flow+laplace"] == 1
 
-    def loss_fn(params, batch_stats, key):
-        out, _ = model.apply({"params": params, "batch_stats": batch_stats}, b["images"], b["K"], b["E"],
-                             b["depth_range"], key=key, train=True, mutable=["batch_stats"])
-        return ds_pmnet_loss(out, b["depth_gt"], b["depth_range"], units=units)[0]
 
-    grad_fn = jax.jit(jax.grad(loss_fn))
-    params = variables["params"]
-    grads = grad_fn(params, variables["batch_stats"], jax.random.key(3))
-    flat = {jax.tree_util.keystr(k): np.asarray(g) for k, g in jax.tree_util.tree_leaves_with_path(grads)}
+@pytest.mark.slow
+def test_every_parameter_gets_a_finite_nonzero_gradient(trained):
+    # The gradients of the training run's first two steps (the learning test below runs the rest).
+    first, second = trained("plane_flow+laplace").grads
+    flat = {jax.tree_util.keystr(k): np.asarray(g) for k, g in jax.tree_util.tree_leaves_with_path(first)}
     assert all(np.all(np.isfinite(g)) for g in flat.values())
     zero = sorted(k for k, g in flat.items() if not np.any(g))
     # At initialisation the flow predictors are zero, which zeroes exactly the gradient of the
@@ -398,59 +491,21 @@ def test_every_parameter_gets_a_finite_nonzero_gradient():
     assert np.any(flat["['plane_indicator']['predictor_coarse']['kernel']"])
     assert np.any(flat["['plane_indicator']['predictor_residual']['kernel']"])
     # One Adam step later the predictors are non-zero and every leaf gets a gradient.
-    opt = optax.adam(1e-3)
-    updates, _ = opt.update(grads, opt.init(params), params)
-    params = optax.apply_updates(params, updates)
-    grads = grad_fn(params, variables["batch_stats"], jax.random.key(3))
-    leaves = jax.tree_util.tree_leaves_with_path(grads)
+    leaves = jax.tree_util.tree_leaves_with_path(second)
     assert len(leaves) == len(flat)
     for k, g in leaves:
         g = np.asarray(g)
         assert np.all(np.isfinite(g)) and np.any(g), jax.tree_util.keystr(k)
 
 
-# ---------------------------------------------------------------------------------------------
-# Learning on one synthetic scene
-# ---------------------------------------------------------------------------------------------
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["plane_flow+laplace", "fixed+uniform"])
-def test_a_hundred_adam_steps_cut_the_depth_error_fivefold(name):
-    b = _batch(64, 80, views=3)
-    cfg = CONFIGS[name]
-    model = DSPMNet(cfg)
-    variables = _init(model, b)
-    units = tuple(cfg.unit(l) for l in range(1, 5))
-    opt = optax.adam(1e-3)
-    valid = b["depth_gt"] > 0
-
-    @jax.jit
-    def step(params, batch_stats, opt_state, key):
-        def loss_fn(p):
-            out, upd = model.apply({"params": p, "batch_stats": batch_stats}, b["images"], b["K"], b["E"],
-                                   b["depth_range"], key=key, train=True, mutable=["batch_stats"])
-            return ds_pmnet_loss(out, b["depth_gt"], b["depth_range"], units=units)[0], upd["batch_stats"]
-        (loss, new_stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
-        updates, opt_state = opt.update(grads, opt_state, params)
-        return optax.apply_updates(params, updates), new_stats, opt_state, loss
-
-    @jax.jit
-    def mae(params, batch_stats):
-        out = model.apply({"params": params, "batch_stats": batch_stats}, b["images"], b["K"], b["E"],
-                          b["depth_range"], key=jax.random.key(99), train=False)
-        return jnp.sum(jnp.abs(out["depth"] - b["depth_gt"]) * valid) / jnp.sum(valid)
-
-    params, stats = variables["params"], variables["batch_stats"]
-    opt_state = opt.init(params)
-    before = float(mae(params, stats))
-    base = jax.random.key(0)
-    # On both rows the error falls steeply well before step 100, so 100 steps leave a margin
-    # over the 5x asked here.
-    for i in range(100):
-        params, stats, opt_state, loss = step(params, stats, opt_state, jax.random.fold_in(base, i))
-    after = float(mae(params, stats))
-    print(f"{name}: full-resolution depth MAE {before:.4f} -> {after:.4f} ({before / after:.1f}x), "
-          f"final loss {float(loss):.3f}")
-    assert np.isfinite(after)
-    assert after * 5 <= before
+def test_a_hundred_adam_steps_cut_the_depth_error_fivefold(trained, forward, name):
+    run = trained(name)
+    print(f"{name}: full-resolution depth MAE {run.before:.4f} -> {run.after:.4f} ({run.before / run.after:.1f}x), "
+          f"final loss {run.loss:.3f}")
+    assert forward.traces[name] == 1  # the MAE before and after ran one compiled forward
+    assert np.isfinite(run.after)
+    # The error falls only after step 40 on both rows (about 3x by step 60, 11-13x at step 100 in
+    # a probe), so 100 steps leave a margin over the 5x asked here.
+    assert run.after * 5 <= run.before

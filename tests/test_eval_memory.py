@@ -1,8 +1,8 @@
 """The inference-only memory savings are the same function: the feature pyramid one view at a
 time and the matcher on row windows, against the batched / untiled modules with the same
-variables; the row plan against a brute-force check of its promises."""
+variables; the row plan against a brute-force check of its promises. The whole model on row
+windows is checked in test_ds_pmnet.py, beside the untiled forward it is compared with."""
 
-import dataclasses
 import re
 
 import flax.linen as nn
@@ -10,10 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_ds_pmnet import _batch
 
-from ds_pmnet_jax import checkpoints
-from ds_pmnet_jax.models.ds_pmnet import DSPMNet, DSPMNetConfig
 from ds_pmnet_jax.modules.features import FeaturePyramid, features_per_view
 from ds_pmnet_jax.modules.matcher import (
     ROW_TILE_HALO,
@@ -126,24 +123,6 @@ def test_features_per_view_is_the_batched_pyramid():
     for level, (a, b) in enumerate(zip(got, batched), start=1):
         assert a.shape == (2, 3) + b.shape[1:]
         np.testing.assert_allclose(a.reshape(b.shape), b, atol=1e-5, err_msg=f"level {level}")
-
-
-@pytest.mark.slow
-def test_model_with_row_windows_equals_the_untiled_forward():
-    b = _batch(64, 80, 3)
-    plain_cfg = DSPMNetConfig(eval_tile_size=0)
-    args = (b["images"], b["K"], b["E"], b["depth_range"])
-    # The shipped weights (the default config's tree; loading them compiles nothing), perturbed.
-    shipped, shipped_cfg = checkpoints.load_variables(checkpoints.resolve("pretrained:ds_pmnet"))
-    assert dataclasses.replace(shipped_cfg, eval_tile_size=0) == plain_cfg
-    variables = _perturb(shipped)
-    plain = jax.jit(lambda v: DSPMNet(plain_cfg).apply(v, *args, key=jax.random.key(2)))
-    # 64 x 80 with 16 hypotheses at scale 4 and 16 at scale 3: 6 and 2 row windows.
-    tiled_cfg = dataclasses.replace(plain_cfg, eval_tile_size=15_000)
-    saved = jax.jit(lambda v: DSPMNet(tiled_cfg).apply(v, *args, key=jax.random.key(2)))
-    want, got = plain(variables), saved(variables)
-    for key in ("depth", "confidence", "uncertainty", "mixture_confidence"):
-        np.testing.assert_allclose(got[key], want[key], atol=1e-4, err_msg=key)
 
 
 def test_warp_channel_planes_compute_the_same_matcher():

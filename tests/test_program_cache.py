@@ -173,7 +173,7 @@ def test_program_cache_limit_comes_from_the_environment(monkeypatch):
     assert runtime.program_cache_max_bytes() == runtime.DEFAULT_PROGRAMS_MAX_MIB * 2**20
     monkeypatch.setenv("DS_PMNET_PROGRAMS_MAX_MIB", "2.5")
     assert runtime.program_cache_max_bytes() == int(2.5 * 2**20)
-    for bad in ("lots", "-1", "nan"):
+    for bad in ("lots", "-1", "nan", "inf"):
         monkeypatch.setenv("DS_PMNET_PROGRAMS_MAX_MIB", bad)
         with pytest.raises(ValueError, match="DS_PMNET_PROGRAMS_MAX_MIB"):
             runtime.program_cache_max_bytes()
@@ -196,10 +196,10 @@ def test_a_full_program_folder_keeps_the_programs_used_last(port, tmp_path, monk
     assert full.stat().st_mtime > 1.0
     monkeypatch.setattr(inference, "STORED_RUNS", {})
     limited = inference.make_predict_fn(cfg, program_dir=tmp_path, program_max_bytes=full.stat().st_size)
-    limited(*small)
+    out = limited(*small)
     (kept,) = tmp_path.glob(f"*{program_cache.SUFFIX}")
     assert kept != full and not full.exists()
-    assert np.asarray(limited(*small)["depth"]).shape == (1, 16, 24)
+    assert np.asarray(out["depth"]).shape == (1, 16, 24)  # the program just written ran
 
 
 def test_prune_leaves_a_program_it_may_not_delete_and_goes_on(tmp_path, monkeypatch):

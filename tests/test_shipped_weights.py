@@ -14,7 +14,7 @@ import json
 import numpy as np
 from conftest import script_module, shared_path
 
-from ds_pmnet_jax import checkpoints, evaluate
+from ds_pmnet_jax import checkpoints, evaluate, runtime
 from ds_pmnet_jax.models.ds_pmnet import DSPMNetConfig
 
 # AbsRel per reference frame (sources from frames 65-83, 5 views, 536 x 360, seed 0).
@@ -24,6 +24,9 @@ MEASURED_ABSREL = {65: 0.1610, 74: 0.1148, 83: 0.0470}
 
 def test_shipped_ds_pmnet_keeps_its_measured_accuracy_on_real_frames():
     scene = shared_path("data", "dvmvs_hololens")
+    # As the script's main does (conftest points the cache at this session's folder): the
+    # evaluate.py test below then reads this program back instead of compiling it again.
+    runtime.enable_compilation_cache()
     _, model_config = checkpoints.load_variables("pretrained:ds_pmnet")
     assert isinstance(model_config, DSPMNetConfig)
     rows, calibration = script_module("real_frames_report").evaluate_model("pretrained:ds_pmnet", scene, "65-83", 5,
