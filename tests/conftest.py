@@ -13,19 +13,50 @@ import pathlib
 os.environ.setdefault("JAX_NUM_CPU_DEVICES", "2")
 
 import atexit  # noqa: E402
+import json  # noqa: E402
 import shutil  # noqa: E402
 import tempfile  # noqa: E402
 
+import jax  # noqa: E402
 import pytest  # noqa: E402
 
-# The persistent compilation cache, which `evaluate.main` and the training subprocesses turn on,
-# points at a folder of this session's own: the suite starts as cold as on a clean CI machine
+# A folder of this test session's own, made by the first process (the xdist workers inherit it).
+if "DS_PMNET_TEST_SESSION_DIR" not in os.environ:
+    os.environ["DS_PMNET_TEST_SESSION_DIR"] = tempfile.mkdtemp(prefix="ds_pmnet_test_session_")
+    atexit.register(shutil.rmtree, os.environ["DS_PMNET_TEST_SESSION_DIR"], ignore_errors=True)
+SESSION_DIR = pathlib.Path(os.environ["DS_PMNET_TEST_SESSION_DIR"])
+
+# The persistent compilation cache, which `evaluate.main`, a few tests and the evaluate.py and
+# train.py subprocesses turn on, lives there: the suite starts as cold as on a clean CI machine
 # (a warm ~/.cache would hide compile time), and later tests still reuse what earlier ones
-# compiled. A DS_PMNET_CACHE_DIR set by the caller is kept.
-if "DS_PMNET_CACHE_DIR" not in os.environ:
-    _SESSION_CACHE = tempfile.mkdtemp(prefix="ds_pmnet_test_jax_cache_")
-    os.environ["DS_PMNET_CACHE_DIR"] = _SESSION_CACHE
-    atexit.register(shutil.rmtree, _SESSION_CACHE, ignore_errors=True)
+# compiled. A DS_PMNET_CACHE_DIR set by the caller is kept ('' for no cache). It stays off in a
+# test process until something turns it on: turned on for the whole session, its writes cost
+# what its reads saved (the README's "Run the tests").
+os.environ.setdefault("DS_PMNET_CACHE_DIR", str(SESSION_DIR / "jax_compilation_cache"))
+# What each test process read back from it, added up in the summary line.
+_CACHE_READS = {"programs": 0, "seconds": 0.0}
+
+
+def _count_cache_read(event: str, seconds: float, **_) -> None:
+    if event == "/jax/compilation_cache/compile_time_saved_sec":
+        _CACHE_READS["programs"] += 1
+        _CACHE_READS["seconds"] += seconds
+
+
+jax.monitoring.register_event_duration_secs_listener(_count_cache_read)
+
+
+def pytest_sessionfinish(session):
+    if _CACHE_READS["programs"]:
+        (SESSION_DIR / f"cache-reads-{os.getpid()}.json").write_text(json.dumps(_CACHE_READS))
+
+
+def pytest_terminal_summary(terminalreporter):
+    reads = [json.loads(p.read_text()) for p in SESSION_DIR.glob("cache-reads-*.json")]
+    terminalreporter.write_line(
+        f"persistent compilation cache: {sum(r['programs'] for r in reads)} programs read back by the test processes, "
+        f"{sum(r['seconds'] for r in reads):.0f} s of compiling saved")
+
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 SHARED = REPO_ROOT.parent / "shared"
