@@ -30,8 +30,8 @@ SESSION_DIR = pathlib.Path(os.environ["DS_PMNET_TEST_SESSION_DIR"])
 # train.py subprocesses turn on, lives there: the suite starts as cold as on a clean CI machine
 # (a warm ~/.cache would hide compile time), and later tests still reuse what earlier ones
 # compiled. A DS_PMNET_CACHE_DIR set by the caller is kept ('' for no cache). It stays off in a
-# test process until something turns it on: turned on for the whole session, its writes cost
-# what its reads saved (the README's "Run the tests").
+# test process until something turns it on: turned on for the whole session, it read back no
+# more programs than this (the README's "Run the tests").
 os.environ.setdefault("DS_PMNET_CACHE_DIR", str(SESSION_DIR / "jax_compilation_cache"))
 # What each test process read back from it, added up in the summary line.
 _CACHE_READS = {"programs": 0, "seconds": 0.0}
