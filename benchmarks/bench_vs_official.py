@@ -33,11 +33,12 @@ default the copy in ``../shared/reference/patchmatchnet/official_code_c6d2dce`` 
 Reported per model and size, with the ratio ours / official: the median forward of ``--runs``
 timed forwards after one warm-up; the first call (model construction and weight loading, for
 ours the trace and the XLA compile with the persistent compilation cache off, and the first
-forward); the peak RSS of the process (``ru_maxrss``). A measurement during which other
-processes used the CPU (the process's CPU time below ``--min-cpu-share`` of the machine's busy
-time, as ``bench_train_step.py`` checks) is repeated up to ``--attempts`` times; the discarded
-runs are counted. GFLOP is the model's arithmetic as XLA counts it (:func:`model_gflop`), and
-GFLOP/s that over the median forward: the official's count is the port's, the same network.
+forward; a second table splits ours by phase); the peak RSS of the process (``ru_maxrss``). A
+measurement during which other processes used the CPU (the process's CPU time below
+``--min-cpu-share`` of the machine's busy time, as ``bench_train_step.py`` checks) is repeated
+up to ``--attempts`` times; the discarded runs are counted. GFLOP is the model's arithmetic as
+XLA counts it (:func:`model_gflop`), and GFLOP/s that over the median forward: the official's
+count is the port's, the same network.
 """
 
 from __future__ import annotations
@@ -183,7 +184,12 @@ def ours_child(ns) -> dict:
     # or with XLA's defaults for the *_xla_defaults rows.
     predict = inference.make_predict_fn(model_config, {} if ns.child.endswith("_xla_defaults") else None)
     forward = jax.jit(predict.forward, compiler_options=predict.compiler_options or None)
-    compiled = forward.lower(variables, *args).compile()
+    traced = forward.trace(variables, *args)
+    t_trace = time.perf_counter()
+    lowered = traced.lower()
+    t_lower = time.perf_counter()
+    compiled = lowered.compile()
+    t_xla = time.perf_counter()
     if not ns.child.endswith("_keep_freed_memory"):
         runtime.release_freed_memory()  # as inference.Predictor does between a compile and the first run
     t2 = time.perf_counter()
@@ -192,7 +198,8 @@ def ours_child(ns) -> dict:
     jax.block_until_ready(compiled(variables, *args))  # the warm-up forward
     out = _timed(lambda: jax.block_until_ready(compiled(variables, *args)), ns.runs)
     out["gflop"] = model_gflop(model_config, variables, args)
-    return {**out, "import_s": import_s, "init_s": t1 - t0, "compile_s": t2 - t1, "first_forward_s": t3 - t2,
+    return {**out, "import_s": import_s, "init_s": t1 - t0, "compile_s": t2 - t1, "trace_s": t_trace - t1,
+            "lower_s": t_lower - t_trace, "xla_compile_s": t_xla - t_lower, "first_forward_s": t3 - t2,
             "first_call_s": t3 - t0, "threads": len(os.sched_getaffinity(0)), "version": f"JAX {jax.__version__}",
             "devices": str(jax.devices())}
 
@@ -317,6 +324,15 @@ def table(results: list[dict], ns, cpu: str) -> str:
         lines.append(f"| {r['size']} | {LABELS[r['model']]} | {cell(r, 'median_s', '.3f')}{noisy} | "
                      f"{cell(r, 'first_call_s', '.2f')} | {cell(r, 'peak_rss_MiB', '.0f')} | "
                      f"{flops(r)} | {r['cpu_share']:.0%} | {r['discarded']} |")
+    phased = [r for r in results if "trace_s" in r]
+    if phased:
+        lines += ["", "Our first calls by phase (s): weights loaded, Python tracing, lowering to StableHLO, the XLA "
+                  "compile, and the first forward (after the release of the compiler's freed memory).", "",
+                  "| input | model | weights | trace | lower | XLA compile | first forward | first call |",
+                  "|---|---|---|---|---|---|---|---|"]
+        lines += [f"| {r['size']} | {LABELS[r['model']]} | {r['init_s']:.2f} | {r['trace_s']:.2f} | "
+                  f"{r['lower_s']:.2f} | {r['xla_compile_s']:.2f} | {r['first_forward_s']:.2f} | "
+                  f"{r['first_call_s']:.2f} |" for r in phased]
     discarded = sum(r["discarded"] for r in results)
     lines += ["", "first call: model construction and weight loading, compile (ours: trace + XLA compile, no "
               "persistent cache; torch has none) and the first forward. peak RSS: the process's ru_maxrss. "

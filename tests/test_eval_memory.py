@@ -72,7 +72,7 @@ def test_tiled_matcher_is_the_matcher():
 
         @nn.compact
         def __call__(self, *a):
-            return matcher_by_row_tiles(kwargs, self.tiles, *a, name="tiles", halo=self.halo)
+            return matcher_by_row_tiles(self, kwargs, self.tiles, *a, name="tiles", halo=self.halo)
 
     wrapped = {"params": {"tiles": variables["params"]}, "batch_stats": {"tiles": variables["batch_stats"]}}
     for tiles in (2, 3, 5):
@@ -117,7 +117,7 @@ def test_features_per_view_is_the_batched_pyramid():
     class PerView(nn.Module):
         @nn.compact
         def __call__(self, x):
-            return features_per_view(pyramid.channels, x, name="pyramid")
+            return features_per_view(self, pyramid.channels, x, name="pyramid")
 
     got = PerView().apply({k: {"pyramid": v} for k, v in variables.items()}, images)
     for level, (a, b) in enumerate(zip(got, batched), start=1):

@@ -202,7 +202,7 @@ class DSPMNet(nn.Module):
                 images.reshape((batch * views,) + images.shape[2:]), train)
             feats = [f.reshape((batch, views) + f.shape[1:]) for f in feats]
         else:  # the same function, one view at a time: a fraction of the peak memory
-            feats = list(features_per_view(cfg.feature_channels, images, name="features"))
+            feats = list(features_per_view(self, cfg.feature_channels, images, name="features"))
         sizes = [(f.shape[2], f.shape[3]) for f in feats]
 
         # Stage II's fields for every level.
@@ -253,7 +253,7 @@ class DSPMNet(nn.Module):
             volume = hyps.shape[1] * h * w
             tiles = -(-volume // cfg.eval_tile_size) if cfg.eval_tile_size > 0 else 1
             if tiles > 1 and not train and not self.is_initializing():
-                res = matcher_by_row_tiles(matcher_kwargs, tiles, *matcher_in, name=f"matcher{level}")
+                res = matcher_by_row_tiles(self, matcher_kwargs, tiles, *matcher_in, name=f"matcher{level}")
             else:
                 res = ProbabilisticMatcher(**matcher_kwargs, name=f"matcher{level}")(*matcher_in, train)
             mu, e_sigma2, prob = res["t"], res["e_sigma2"], res["prob"]

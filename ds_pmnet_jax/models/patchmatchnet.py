@@ -620,7 +620,7 @@ class PatchmatchNet(nn.Module):
             # The same function, one view at a time (the same variables): the full-resolution
             # activations exist for one view, and the stored pyramid is the scan's output, which
             # XLA cannot fuse into the stages' reads (it kept their inputs alive until stage 1).
-            levels = features_per_view(FeatureNet.channels, images, name="feature")
+            levels = features_per_view(self, FeatureNet.channels, images, name="feature")
             features = dict(zip(STAGES, levels))
         else:
             flat = FeatureNet(name="feature")(images.reshape((batch * views, height, width, 3)), train)

@@ -12,9 +12,11 @@ from collections.abc import Sequence
 
 import flax.linen as nn
 import jax
+import jax.numpy as jnp
 
 from ds_pmnet_jax import samplers
 from ds_pmnet_jax.layers import ConvBnReLU, PointwiseWeights, conv
+from ds_pmnet_jax.modules.shared_scan import shared_variable_scan
 
 
 class FeaturePyramid(nn.Module):
@@ -75,14 +77,15 @@ class _FeatureScanBody(FeaturePyramid):
         return carry, FeaturePyramid.__call__(self, x, False)
 
 
-def features_per_view(channels: Sequence[int], images: jax.Array, name: str = "features") -> tuple[jax.Array, ...]:
+def features_per_view(parent: nn.Module, channels: Sequence[int], images: jax.Array,
+                      name: str = "features") -> tuple[jax.Array, ...]:
     """FeaturePyramid over ``images [B, V, H, W, 3]`` one view at a time (inference only).
 
     The same function as the pyramid on all ``B * V`` images at once in eval mode, with the
     same variables, but the full-resolution 64-channel top-down activations exist for one view
-    at a time. Returns the levels as ``[B, V, H_l, W_l, C_l]``.
+    at a time. ``parent`` is the calling module (the pyramid is its child ``name``). Returns the
+    levels as ``[B, V, H_l, W_l, C_l]``.
     """
-    scan = nn.scan(_FeatureScanBody, variable_broadcast=("params", "batch_stats"), split_rngs={"params": False},
-                   in_axes=1, out_axes=1)
-    _, feats = scan(channels, name=name)(None, images)
-    return feats
+    _, feats = shared_variable_scan(parent, _FeatureScanBody, name, None, jnp.swapaxes(images, 0, 1),
+                                    channels=channels)
+    return tuple(jnp.swapaxes(f, 0, 1) for f in feats)

@@ -5,7 +5,7 @@ warped to every per-pixel hypothesis, the uncertainty branch giving the Laplace 
 ``psi_i = (alpha_1, alpha_2, sigma_2)`` and the eq. 5 visibility ``u_i`` (``visibility`` in the
 code). ``sigma_2`` is a scale, not a variance: the standard deviation of the second Laplace
 component in hypothesis-index (z) units of the scale, like ``sigma1``. The source views are
-processed one at a time (``nn.scan`` with running sums), so peak memory does not grow with
+processed one at a time (a scan with running sums), so peak memory does not grow with
 the number of views. The unified cost ``sum u_i S_i / (sum u_i + 1e-5)`` (the 1e-5 is
 ``ProbabilisticMatcher.denominator_eps``) goes through a 3D CNN, a softmax over the hypotheses,
 and an expectation in normalised inverse depth ``t``.
@@ -21,6 +21,7 @@ import jax.numpy as jnp
 
 from ds_pmnet_jax import costs, geometry, samplers
 from ds_pmnet_jax.layers import Conv3d, Conv3dBnReLU, PlaneConv2d, conv, pointwise_chain
+from ds_pmnet_jax.modules.shared_scan import shared_variable_scan
 
 LAYOUTS = ("auto", "groups_first", "groups_last")
 
@@ -171,20 +172,10 @@ class ProbabilisticMatcher(nn.Module):
         # scan; otherwise (and at init, when Flax's BatchNorm does not update) they are shared
         # read-only like the parameters.
         carry_stats = train and not self.is_initializing()
-        scan = nn.scan(
-            SourceViewStep,
-            variable_broadcast="params" if carry_stats else ("params", "batch_stats"),
-            variable_carry="batch_stats" if carry_stats else (),
-            split_rngs={"params": False},
-            in_axes=(0, nn.broadcast, nn.broadcast, nn.broadcast, nn.broadcast),
-            out_axes=0,
-            # Training unrolls the few source views: the gradient then needs no per-iteration
-            # residual stacks, which the scan writes and reads back with dynamic slices.
-            unroll=src_features.shape[1] if carry_stats else 1,
-        )
         layout = resolve_layout(self.layout, train)
-        step = scan(self.groups, self.uncertainty_channels, self.sigma1, self.visibility_radius, self.squared,
-                    self.min_z, train, layout, warp_channel_planes=self.warp_channel_planes, name="views")
+        fields = dict(groups=self.groups, uncertainty_channels=self.uncertainty_channels, sigma1=self.sigma1,
+                      visibility_radius=self.visibility_radius, squared=self.squared, min_z=self.min_z,
+                      train=train, layout=layout, warp_channel_planes=self.warp_channel_planes)
         dtype = ref_features.dtype
         groups_first = layout == "groups_first"
         volume = ((batch, self.groups, num_hyp, height, width) if groups_first
@@ -192,8 +183,18 @@ class ProbabilisticMatcher(nn.Module):
         carry = (jnp.zeros(volume, dtype), jnp.zeros((batch, height, width), dtype),
                  jnp.zeros((batch, height, width), dtype))
         xs = (jnp.swapaxes(src_features, 0, 1), jnp.swapaxes(K[:, 1:], 0, 1), jnp.swapaxes(E[:, 1:], 0, 1))
-        (sum_cost, sum_vis, sum_sigma), (alpha, sigma2, vis) = step(carry, xs, ref_features, depth, K[:, 0],
-                                                                     E[:, 0])
+        consts = (ref_features, depth, K[:, 0], E[:, 0])
+        if carry_stats:
+            scan = nn.scan(SourceViewStep, variable_broadcast="params", variable_carry="batch_stats",
+                           split_rngs={"params": False}, in_axes=(0,) + (nn.broadcast,) * len(consts), out_axes=0,
+                           # Training unrolls the few source views: the gradient then needs no
+                           # per-iteration residual stacks, which the scan writes and reads back
+                           # with dynamic slices.
+                           unroll=src_features.shape[1])
+            (sum_cost, sum_vis, sum_sigma), (alpha, sigma2, vis) = scan(**fields, name="views")(carry, xs, *consts)
+        else:
+            (sum_cost, sum_vis, sum_sigma), (alpha, sigma2, vis) = shared_variable_scan(
+                self, SourceViewStep, "views", carry, xs, *consts, **fields)
         cost = costs.weighted_view_mean((sum_cost, sum_vis), self.denominator_eps, layout)
         cost = jnp.moveaxis(cost, 1, -1) if groups_first else cost  # the regulariser's convs are channels last
         e_sigma2 = sum_sigma / (sum_vis + self.denominator_eps)
@@ -250,14 +251,15 @@ def row_tiles(height: int, tiles: int, halo: int = ROW_TILE_HALO) -> list[tuple[
     return [(s, a, b) for s, a, b in out if b > a]
 
 
-def matcher_by_row_tiles(matcher_kwargs: dict, tiles: int, ref_features, src_features, t, depth_range, K, E, *,
-                         name: str, halo: int = ROW_TILE_HALO) -> dict:
+def matcher_by_row_tiles(parent: nn.Module, matcher_kwargs: dict, tiles: int, ref_features, src_features, t,
+                         depth_range, K, E, *, name: str, halo: int = ROW_TILE_HALO) -> dict:
     """ProbabilisticMatcher (eval mode) on row windows of the reference, one window at a time.
 
     The same function and variables as ``ProbabilisticMatcher(**matcher_kwargs, name=name)``
     with ``train=False``: each window carries ``halo`` (``ROW_TILE_HALO``) rows of context and the
     reference principal point is shifted to the window, so the kept rows are exact; peak memory
-    falls with the window size. Shapes as for :class:`ProbabilisticMatcher`.
+    falls with the window size. ``parent`` is the calling module (the matcher is its child
+    ``name``). Shapes as for :class:`ProbabilisticMatcher`.
     """
     height = t.shape[2]
     plan = row_tiles(height, tiles, halo)
@@ -267,9 +269,8 @@ def matcher_by_row_tiles(matcher_kwargs: dict, tiles: int, ref_features, src_fea
     t_w = jnp.stack([jax.lax.slice_in_dim(t, s, s + win, axis=2) for s in starts])
     # Pixel row y of a window is row y + s of the image: shift the reference's c_y by -s.
     K_w = jnp.stack([K.at[:, 0, 1, 2].add(-float(s)) for s in starts])
-    scan = nn.scan(_MatcherRowTile, variable_broadcast=("params", "batch_stats"), split_rngs={"params": False},
-                   in_axes=(0, nn.broadcast, nn.broadcast, nn.broadcast), out_axes=0)
-    _, res = scan(**matcher_kwargs, name=name)(None, (ref_w, t_w, K_w), src_features, depth_range, E)
+    _, res = shared_variable_scan(parent, _MatcherRowTile, name, None, (ref_w, t_w, K_w), src_features, depth_range,
+                                  E, **matcher_kwargs)
     out = {}
     for key, axis in _ROW_AXIS.items():
         parts = [jax.lax.slice_in_dim(res[key][i], a - s, b - s, axis=axis) for i, (s, a, b) in enumerate(plan)]
