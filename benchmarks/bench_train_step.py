@@ -1,5 +1,6 @@
-"""Training-step benchmark: compile time and step time of the jitted training step, against a
-baseline measured in the same run, and where the step's time goes.
+"""Training-step benchmark: the time to create the train state (``training.create_train_state``,
+which compiles ``model.init``), the compile time and step time of the jitted training step,
+against a baseline measured in the same run, and where the step's time goes.
 
     python benchmarks/bench_train_step.py                                  # configs/synthetic_cpu.py
     python benchmarks/bench_train_step.py --baseline-tree /tmp/base        # + an older checkout
@@ -131,8 +132,11 @@ def child(args) -> dict:
     tx = training.make_optimizer(cfg.optim, steps_per_epoch)
     mesh = training.make_mesh()
     height, width = batch["images"].shape[2:4]
+    t0 = time.perf_counter()
     state = training.create_train_state(model, tx, jax.random.key(cfg.seed), mesh, num_views=cfg.data.num_views,
                                         height=height, width=width)
+    jax.block_until_ready(state)
+    init_s = time.perf_counter() - t0
     step = training.make_train_step(model, tx, cfg.loss, jax.random.key(1), mesh)
     gbatch = training.global_batch(batch, mesh)
     t0 = time.perf_counter()
@@ -149,7 +153,7 @@ def child(args) -> dict:
         state, metrics = compiled(state, gbatch)
         jax.block_until_ready(metrics)
         times.append(time.perf_counter() - t0)
-    out = {"compile_s": compile_s, "step_s": float(np.median(times)), "times": times, **first}
+    out = {"init_s": init_s, "compile_s": compile_s, "step_s": float(np.median(times)), "times": times, **first}
     if args.profile:
         trace_dir = pathlib.Path(args.profile_dir) / f"run{os.getpid()}"  # one trace per child
         with jax.profiler.trace(str(trace_dir)):
@@ -258,15 +262,16 @@ def main(argv=None) -> int:
         steps = [r["step_s"] for r in rs]
         results.append(dict(rs[0], label=label, step_s=float(np.median(steps)), round_steps=steps,
                             compile_s=float(np.median([r["compile_s"] for r in rs])),
+                            init_s=float(np.median([r["init_s"] for r in rs])),
                             discarded=sum(r["discarded"] for r in rs), noisy=any(r.get("noisy") for r in rs)))
     base = results[0]
-    print(f"| run | compile (s) | step (s, median of {ns.runs}; of the rounds' medians) | speed-up | first loss "
-          "| first grad norm | discarded |")
-    print("|---|---|---|---|---|---|---|")
+    print(f"| run | state init (s) | compile (s) | step (s, median of {ns.runs}; of the rounds' medians) "
+          "| speed-up | first loss | first grad norm | discarded |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in results:
         noisy = " (noisy)" if r.get("noisy") else ""
         spread = f" ({min(r['round_steps']):.3f}-{max(r['round_steps']):.3f})" if ns.rounds > 1 else ""
-        print(f"| {r['label']} | {r['compile_s']:.1f} | {r['step_s']:.3f}{spread}{noisy} | "
+        print(f"| {r['label']} | {r['init_s']:.1f} | {r['compile_s']:.1f} | {r['step_s']:.3f}{spread}{noisy} | "
               f"{base['step_s'] / r['step_s']:.2f}x | {r['loss']:.6g} | {r['grad_norm']:.6g} | {r['discarded']} |")
     for r in results:
         if "profile" in r:

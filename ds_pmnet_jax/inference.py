@@ -56,7 +56,7 @@ from ds_pmnet_jax import program_cache, runtime, viz
 from ds_pmnet_jax.data import io, layouts, resizing
 from ds_pmnet_jax.data.layouts import SceneReader, ViewError
 from ds_pmnet_jax.models.ds_pmnet import DSPMNet, DSPMNetConfig
-from ds_pmnet_jax.models.inputs import placeholder_inputs
+from ds_pmnet_jax.models.inputs import INIT_COMPILER_OPTIONS, init_compiler_options, placeholder_inputs
 from ds_pmnet_jax.models.patchmatchnet import PatchmatchNet, PatchmatchNetConfig
 
 __all__ = [
@@ -289,23 +289,29 @@ def make_predict_fn(model_config, compiler_options: dict | None = None, *,
                      program_max_bytes=None if program_max_bytes is None else int(program_max_bytes))
 
 
-@functools.partial(jax.jit, static_argnames=("model_config",))
 def _init_model(init_key, draw_key, *, model_config):
     model = PatchmatchNet(model_config) if isinstance(model_config, PatchmatchNetConfig) else DSPMNet(model_config)
     variables = model.init(init_key, *placeholder_inputs(1, 2, 16, 16), key=draw_key)
     return {"params": variables["params"], "batch_stats": variables.get("batch_stats", {})}
 
 
+@functools.cache
+def _jit_init(top_level: bool):
+    """:func:`_init_model` jitted, with ``INIT_COMPILER_OPTIONS`` where it is the top-level jit."""
+    return jax.jit(_init_model, static_argnames=("model_config",),
+                   compiler_options=INIT_COMPILER_OPTIONS if top_level else None)
+
+
 def init_variables(model_config, key: jax.Array) -> dict:
     """Randomly initialised ``{"params", "batch_stats"}`` for ``model_config`` (``--init random``).
 
     The model's own initialisers (``model.init``), on a tiny 2-view 16x16 input (parameter shapes
-    do not depend on the input size). ``init`` runs the forward, so this compiles it once per
-    config and process (about as long as compiling a forward).
+    do not depend on the input size). ``init`` traces the forward once per config and process;
+    XLA removes it and compiles the draws, with ``models.inputs.INIT_COMPILER_OPTIONS``.
     """
     if isinstance(model_config, (PatchmatchNetConfig, DSPMNetConfig)):
         init_key, draw_key = jax.random.split(key)
-        return _init_model(init_key, draw_key, model_config=model_config)
+        return _jit_init(init_compiler_options(key) is not None)(init_key, draw_key, model_config=model_config)
     raise ValueError(f"no model for config type {type(model_config).__name__}")
 
 

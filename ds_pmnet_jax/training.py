@@ -55,7 +55,7 @@ from jax.sharding import PartitionSpec as P
 
 from ds_pmnet_jax.losses import ds_pmnet_loss, patchmatchnet_loss
 from ds_pmnet_jax.models.ds_pmnet import DSPMNetConfig
-from ds_pmnet_jax.models.inputs import placeholder_inputs
+from ds_pmnet_jax.models.inputs import init_compiler_options, placeholder_inputs
 
 __all__ = [
     "BATCH_KEYS",
@@ -248,9 +248,11 @@ def model_init_fn(model, tx, num_views: int, height: int, width: int) -> Callabl
 
 
 def create_train_state(model, tx, key: jax.Array, mesh: Mesh, *, num_views: int, height: int, width: int) -> TrainState:
-    """A fresh, replicated train state: ``jax.jit(init, out_shardings=replicated(mesh))(key)``."""
+    """A fresh, replicated train state: ``jax.jit(init, out_shardings=replicated(mesh))(key)``,
+    compiled with ``models.inputs.INIT_COMPILER_OPTIONS`` (the same values, a shorter compile)
+    unless it is traced inside another jit."""
     init = model_init_fn(model, tx, num_views, height, width)
-    return jax.jit(init, out_shardings=replicated(mesh))(key)
+    return jax.jit(init, out_shardings=replicated(mesh), compiler_options=init_compiler_options(key))(key)
 
 
 def abstract_train_state(model, tx, mesh: Mesh, *, num_views: int, height: int, width: int):

@@ -29,10 +29,12 @@ import pytest
 from conftest import REPO_ROOT
 
 from ds_pmnet_jax import config as config_lib
-from ds_pmnet_jax import run_log, training
+from ds_pmnet_jax import inference, run_log, training
 from ds_pmnet_jax.data import synthetic
 from ds_pmnet_jax.experiment import CheckpointConfig, OptimConfig
 from ds_pmnet_jax.models.ds_pmnet import DSPMNet
+from ds_pmnet_jax.models.inputs import INIT_COMPILER_OPTIONS, placeholder_inputs
+from ds_pmnet_jax.models.patchmatchnet import PatchmatchNet, PatchmatchNetConfig
 
 SYNTHETIC_CPU = REPO_ROOT / "configs" / "synthetic_cpu.py"
 
@@ -123,6 +125,36 @@ def test_sharded_step_matches_single_device_step(tiny):
     assert _max_abs_diff(tiny.new[2].params, tiny.new[1].params) < 1e-5
     assert _max_abs_diff(tiny.new[2].batch_stats, tiny.new[1].batch_stats) < 1e-5
     assert _max_abs_diff(tiny.new[2].opt_state, tiny.new[1].opt_state) < 1e-5
+
+
+def test_the_init_compile_options_give_the_variables_of_xla_defaults(tiny):
+    """create_train_state and inference.init_variables compile model.init without LLVM's
+    optimisations (models.inputs.INIT_COMPILER_OPTIONS): the same bits as XLA's defaults, for
+    DS-PMNet (the tiny fixture's state, optimiser state included) and the PatchmatchNet port."""
+    assert INIT_COMPILER_OPTIONS == {"xla_backend_optimization_level": 0}
+    init = training.model_init_fn(tiny.model, tiny.tx, V, H, W)
+    want = jax.jit(init, out_shardings=training.replicated(tiny.meshes[2]))(jax.random.key(0))
+    assert jax.tree_util.tree_structure(want) == jax.tree_util.tree_structure(tiny.states[2])
+    for got, ref in zip(_leaves(tiny.states[2]), _leaves(want)):
+        np.testing.assert_array_equal(got, ref)
+    key = jax.random.key(7)
+    got = inference.init_variables(PatchmatchNetConfig(), key)
+
+    def pmnet_init(init_key, draw_key):
+        variables = PatchmatchNet(PatchmatchNetConfig()).init(init_key, *placeholder_inputs(1, 2, 16, 16),
+                                                               key=draw_key)
+        return {"params": variables["params"], "batch_stats": variables.get("batch_stats", {})}
+
+    want = jax.jit(pmnet_init)(*jax.random.split(key))
+    assert jax.tree_util.tree_structure(want) == jax.tree_util.tree_structure(got)
+    for a, b in zip(_leaves(got), _leaves(want)):
+        np.testing.assert_array_equal(a, b)
+    # Inside another trace both leave the options out: XLA takes them at the top level only.
+    shapes = jax.eval_shape(lambda k: training.create_train_state(tiny.model, tiny.tx, k, tiny.meshes[2], num_views=V,
+                                                                  height=H, width=W), jax.random.key(0))
+    assert jax.tree.map(jnp.shape, shapes) == jax.tree.map(jnp.shape, tiny.states[2])
+    nested = jax.eval_shape(lambda k: inference.init_variables(PatchmatchNetConfig(), k), key)
+    assert jax.tree.map(jnp.shape, nested) == jax.tree.map(jnp.shape, want)
 
 
 def _conv0_batch_moments(images: np.ndarray, kernel: np.ndarray, samples) -> tuple[np.ndarray, np.ndarray]:

@@ -1,9 +1,21 @@
-"""Placeholder model inputs, for ``model.init`` and ``jax.eval_shape`` (both models)."""
+"""Placeholder model inputs, for ``model.init`` and ``jax.eval_shape`` (both models), and the
+XLA options a jitted ``model.init`` compiles with."""
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+
+# A jitted ``model.init`` computes a few dozen random draws (XLA removes the forward it traces
+# for the shapes), yet LLVM's optimisation of that program took most of its compile; without it
+# the variables are the same bits (tests/test_training.py checks both models).
+INIT_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0}
+
+
+def init_compiler_options(key: jax.Array) -> dict | None:
+    """:data:`INIT_COMPILER_OPTIONS` for a jitted init called with ``key``, or None where ``key``
+    is a tracer (inside ``jit`` or ``jax.eval_shape``): XLA takes options at the top level only."""
+    return None if isinstance(key, jax.core.Tracer) else INIT_COMPILER_OPTIONS
 
 
 def placeholder_inputs(batch: int, views: int, height: int, width: int) -> tuple[jax.Array, ...]:
