@@ -48,8 +48,7 @@ class _Inner(nn.Module):
 
     @nn.compact
     def __call__(self, carry, xs, scale):
-        carry, ys = shared_variable_scan(self, _Step, "step", carry, xs, scale, traces=self.traces)
-        return carry, ys
+        return shared_variable_scan(self, _Step, "step", carry, xs, scale, traces=self.traces)
 
 
 def _perturbed(variables, seed=0):

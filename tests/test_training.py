@@ -33,8 +33,8 @@ from ds_pmnet_jax import inference, run_log, training
 from ds_pmnet_jax.data import synthetic
 from ds_pmnet_jax.experiment import CheckpointConfig, OptimConfig
 from ds_pmnet_jax.models.ds_pmnet import DSPMNet
-from ds_pmnet_jax.models.inputs import INIT_COMPILER_OPTIONS, placeholder_inputs
-from ds_pmnet_jax.models.patchmatchnet import PatchmatchNet, PatchmatchNetConfig
+from ds_pmnet_jax.models.inputs import INIT_COMPILER_OPTIONS
+from ds_pmnet_jax.models.patchmatchnet import PatchmatchNetConfig
 
 SYNTHETIC_CPU = REPO_ROOT / "configs" / "synthetic_cpu.py"
 
@@ -139,13 +139,8 @@ def test_the_init_compile_options_give_the_variables_of_xla_defaults(tiny):
         np.testing.assert_array_equal(got, ref)
     key = jax.random.key(7)
     got = inference.init_variables(PatchmatchNetConfig(), key)
-
-    def pmnet_init(init_key, draw_key):
-        variables = PatchmatchNet(PatchmatchNetConfig()).init(init_key, *placeholder_inputs(1, 2, 16, 16),
-                                                               key=draw_key)
-        return {"params": variables["params"], "batch_stats": variables.get("batch_stats", {})}
-
-    want = jax.jit(pmnet_init)(*jax.random.split(key))
+    defaults = jax.jit(inference._init_model, static_argnames=("model_config",))  # XLA's default options
+    want = defaults(*jax.random.split(key), model_config=PatchmatchNetConfig())
     assert jax.tree_util.tree_structure(want) == jax.tree_util.tree_structure(got)
     for a, b in zip(_leaves(got), _leaves(want)):
         np.testing.assert_array_equal(a, b)

@@ -1,7 +1,7 @@
 """A scan of one Flax module over an axis, its variables shared read-only by every step.
 
-Both models loop a module over the source views, the feature pyramid over the views, and the
-tiled matcher over row windows, all with the same variables in every step. ``nn.scan`` does
+DS-PMNet's matcher loops over the source views and its tiled matcher over row windows, and both
+models' feature pyramid loops over the views, with the same variables in every step. ``nn.scan`` does
 that, but it traces its body twice (once to find what depends on the broadcast variables only,
 then for ``jax.lax.scan``), and a scan nested in a scan four times: for DS-PMNet's tiled
 finest matcher that was most of the Python time of a 1600x1200 forward's trace.
@@ -17,7 +17,7 @@ import jax
 
 
 def shared_variable_scan(parent: nn.Module, module: type[nn.Module], name: str, carry, xs, *consts,
-                         unroll: int = 1, **module_fields):
+                         **module_fields):
     """``module(**module_fields)(carry, x, *consts) -> (carry, y)`` scanned over axis 0 of ``xs``.
 
     Args:
@@ -28,7 +28,6 @@ def shared_variable_scan(parent: nn.Module, module: type[nn.Module], name: str, 
       carry: the initial carry (a pytree).
       xs: a pytree scanned over its leading axis.
       *consts: arguments every step reads whole (``nn.broadcast``).
-      unroll: ``jax.lax.scan``'s ``unroll``.
       **module_fields: the module's fields.
 
     Returns ``(carry, ys)``, ``ys`` stacked on axis 0. The variables are read-only: a body that
@@ -36,7 +35,7 @@ def shared_variable_scan(parent: nn.Module, module: type[nn.Module], name: str, 
     """
     if parent.is_initializing():
         scan = nn.scan(module, variable_broadcast=("params", "batch_stats"), split_rngs={"params": False},
-                       in_axes=(0,) + (nn.broadcast,) * len(consts), out_axes=0, unroll=unroll)
+                       in_axes=(0,) + (nn.broadcast,) * len(consts), out_axes=0)
         return scan(**module_fields, name=name)(carry, xs, *consts)
     variables = {collection: tree[name] for collection, tree in parent.variables.items() if name in tree}
     body = module(**module_fields, parent=None)  # unbound: applied with the caller's variables
@@ -44,4 +43,4 @@ def shared_variable_scan(parent: nn.Module, module: type[nn.Module], name: str, 
     def step(c, x):
         return body.apply(variables, c, x, *consts)
 
-    return jax.lax.scan(step, carry, xs, unroll=unroll)
+    return jax.lax.scan(step, carry, xs)
