@@ -122,6 +122,8 @@ def child(args) -> dict:
     from ds_pmnet_jax.models import build_model
 
     cfg = config_lib.apply_overrides(config_lib.load_config(pathlib.Path(args.config)), args.override)
+    if getattr(cfg.train, "reuse_heap_memory", False):  # as train.py does (older trees have no such setting)
+        runtime.reuse_heap_memory()
     if hasattr(runtime, "add_xla_flags"):  # as train.py does (older trees have no such setting)
         runtime.add_xla_flags(cfg.train.xla_flags)
     runtime.enable_compilation_cache(None if args.cache else "")

@@ -11,7 +11,9 @@ eval.sh DTU settings), our PatchmatchNet port (the same paper weights, from
 model's XLA options, as ``evaluate.py`` does (``inference.MODEL_COMPILER_OPTIONS``); ``--models``
 ``patchmatchnet_xla_defaults`` and ``ds_pmnet_xla_defaults`` add rows with XLA's defaults, and
 ``patchmatchnet_keep_freed_memory`` one that skips ``runtime.release_freed_memory()`` after the
-compile (which ``inference.Predictor`` calls before a first run).
+compile (which ``inference.Predictor`` calls before a first run). ``patchmatchnet_reuse_heap_memory``
+and ``ds_pmnet_reuse_heap_memory`` add rows with glibc's malloc set as training sets it
+(``runtime.reuse_heap_memory``; ``evaluate.py`` keeps glibc's defaults).
 
 Inputs: DTU scan24 (``../shared/data/dtu_scan24``), reference view 0 with sources 1, 10, 9, 12,
 batch 1, as our :class:`SceneReader` reads them: the 800x600 JPEGs as they are, resized with
@@ -60,12 +62,14 @@ ROOT = bench_patchmatchnet.REPO_ROOT
 REFERENCE = bench_patchmatchnet.SHARED / "reference" / "patchmatchnet"
 DEFAULT_OFFICIAL = REFERENCE / "official_code_c6d2dce"
 MODELS = ("official", "patchmatchnet", "ds_pmnet", "patchmatchnet_xla_defaults", "ds_pmnet_xla_defaults",
-          "patchmatchnet_keep_freed_memory")
+          "patchmatchnet_keep_freed_memory", "patchmatchnet_reuse_heap_memory", "ds_pmnet_reuse_heap_memory")
 LABELS = {"official": "official PatchmatchNet (torch)", "patchmatchnet": "our PatchmatchNet port (JAX)",
           "ds_pmnet": "our DS-PMNet (JAX)",
           "patchmatchnet_xla_defaults": "our PatchmatchNet port (JAX), XLA's default options",
           "ds_pmnet_xla_defaults": "our DS-PMNet (JAX), XLA's default options",
-          "patchmatchnet_keep_freed_memory": "our PatchmatchNet port (JAX), the compiler's freed memory kept"}
+          "patchmatchnet_keep_freed_memory": "our PatchmatchNet port (JAX), the compiler's freed memory kept",
+          "patchmatchnet_reuse_heap_memory": "our PatchmatchNet port (JAX), freed heap memory reused",
+          "ds_pmnet_reuse_heap_memory": "our DS-PMNet (JAX), freed heap memory reused"}
 # eval.sh's DTU settings, listed stage 1, 2, 3 as the official code takes them.
 EVAL_SH_DTU = {"patchmatch_interval_scale": [0.005, 0.0125, 0.025], "propagation_range": [6, 4, 2],
                "patchmatch_iteration": [1, 2, 2], "patchmatch_num_sample": [8, 8, 16],
@@ -172,6 +176,8 @@ def ours_child(ns) -> dict:
 
     from ds_pmnet_jax import inference, runtime
 
+    if ns.child.endswith("_reuse_heap_memory"):
+        runtime.reuse_heap_memory()  # as train.py does, before JAX starts its threads
     import_s = time.perf_counter() - t0
     jax.config.update("jax_enable_compilation_cache", False)  # the first call compiles, as on a fresh machine
     with np.load(ns.inputs) as f:

@@ -104,6 +104,42 @@ def release_freed_memory() -> bool:
     return True
 
 
+# glibc's mallopt parameters (malloc.h).
+_M_TRIM_THRESHOLD, _M_MMAP_MAX, _M_ARENA_MAX = -1, -4, -8
+
+
+def reuse_heap_memory() -> bool:
+    """Make glibc's malloc keep the memory a compiled program frees, so its next run reuses it.
+
+    XLA:CPU allocates a program's temporary buffers anew for every run. By default glibc serves
+    each large block with a fresh ``mmap`` and unmaps it on ``free``, so every run touches its
+    temporaries for the first time again: one page fault and one page zeroed by the kernel per
+    4 KiB (about 275,000 faults per ``synthetic_cpu`` training step, a DS-PMNet forward at
+    800x600 about 300,000). With one arena for all threads, no ``mmap`` for large blocks
+    (``M_MMAP_MAX = 0``) and no automatic trimming (``M_TRIM_THRESHOLD`` at its maximum), freed
+    blocks stay in the heap and the next run takes them back without a fault.
+    The computed values do not change.
+
+    Process-wide and for the rest of the process; call it first thing, before JAX starts its
+    threads. ``train.py`` does (``TrainConfig.reuse_heap_memory``), where every step runs the
+    same program; the one arena makes XLA's multi-threaded compile slower, which a run pays
+    once. ``evaluate.py`` does not: there the heap's fragments raised the peak RSS
+    (``benchmarks/bench_vs_official.py``'s ``*_reuse_heap_memory`` rows) and the forward ran no
+    faster. Freed memory is still handed back where the code asks for it
+    (:func:`release_freed_memory`). Returns False where the C library is not glibc (nothing is
+    changed).
+    """
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):
+        return False
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    # -1 is read as an unsigned size: the largest threshold, so the heap top is never trimmed
+    # on free (the positive maximum, 2 GiB, is below a training step's freed temporaries).
+    return all(mallopt(param, value) == 1
+               for param, value in ((_M_ARENA_MAX, 1), (_M_MMAP_MAX, 0), (_M_TRIM_THRESHOLD, -1)))
+
+
 def _accepted_by_xla(flag: str) -> bool:
     """Whether this jaxlib's XLA knows ``flag``: an unknown flag in ``XLA_FLAGS`` aborts the
     process, so it is tried in a child process first."""

@@ -653,6 +653,8 @@ def main(argv=None) -> int:
         overrides = list(args.overrides) + (["train.progress=False"] if args.no_progress else [])
         cfg = config_lib.load_config(args.config, overrides)
         if isinstance(cfg, ExperimentConfig):
+            if cfg.train.reuse_heap_memory:
+                runtime.reuse_heap_memory()  # before JAX starts its threads
             runtime.add_xla_flags(cfg.train.xla_flags)  # before anything starts JAX's backend
         training.initialize_distributed(args.coordinator_address, args.num_processes, args.process_id,
                                         auto=args.distributed_auto)

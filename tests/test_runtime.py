@@ -113,3 +113,44 @@ def test_release_freed_memory_hands_freed_heap_pages_back_to_the_os():
     assert got["released"]
     assert got["held"] - got["start"] > 200, got  # freed, but still resident
     assert got["held"] - got["after"] > 200, got  # handed back
+
+
+REUSE_PROBE = """
+import ctypes, json, resource, sys, threading
+from ds_pmnet_jax import runtime
+applied = runtime.reuse_heap_memory() if sys.argv[1] == "reuse" else None
+libc = ctypes.CDLL(None)
+libc.malloc.restype, libc.malloc.argtypes = ctypes.c_void_p, [ctypes.c_size_t]
+libc.free.argtypes = [ctypes.c_void_p]
+size = 256 * 2**20
+faults = []
+
+def run():  # on another thread, as XLA's runs allocate
+    for _ in range(3):  # one block the size of a program's temporaries, touched, freed, again
+        b = libc.malloc(size)
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        ctypes.memset(b, 1, size)
+        faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+        libc.free(b)
+
+t = threading.Thread(target=run)
+t.start()
+t.join()
+print(json.dumps({"applied": applied, "faults": faults, "released": runtime.release_freed_memory()}))
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt and page-fault counts are Linux's")
+def test_reused_heap_memory_is_touched_again_without_page_faults():
+    def probe(mode):
+        out = subprocess.run([sys.executable, "-c", REUSE_PROBE, mode], capture_output=True, text=True, check=True)
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    pages = 256 * 2**20 // os.sysconf("SC_PAGE_SIZE")
+    default, reuse = probe("default"), probe("reuse")
+    # glibc's defaults: each 256 MiB block is a fresh mapping, every page of it faulted in anew.
+    assert min(default["faults"]) > 0.9 * pages, default
+    # Reused: the first touch faults the pages in once, the next blocks take them back.
+    assert reuse["applied"] is True
+    assert reuse["faults"][0] > 0.9 * pages, reuse
+    assert max(reuse["faults"][1:]) < 0.01 * pages, reuse
