@@ -309,10 +309,10 @@ class TrainConfig:
         "" keeps XLA's defaults. The computed function does not change.
       reuse_heap_memory: set glibc's malloc, first thing, so each step reuses the memory the
         step before it freed instead of faulting its temporaries in from the kernel again
-        (``runtime.reuse_heap_memory``). The computed function does not change. Its one arena
-        slows XLA's multi-threaded compile (the step's, once per run, unless the persistent
-        cache has it), so a run gains from about a hundred steps on (README, training-step
-        benchmark); False keeps glibc's defaults.
+        (``runtime.reuse_heap_memory``). The computed function does not change. Off by
+        default: the benchmark's step ran 1.13x faster with it, but in whole ``train.py`` runs
+        the step time was not clearly better and the peak RSS grew by 2 GiB, and its one arena
+        slows XLA's multi-threaded compile (README, training-step benchmark).
       allow_config_change: resume a workdir whose ``config.json`` has other ``model`` or
         ``data`` settings (data loading's ``num_workers`` and ``prefetch`` aside), e.g. more
         training scenes; the checkpoint must still restore into the new model. Without it such
@@ -328,7 +328,7 @@ class TrainConfig:
     compilation_cache_dir: str = "default"
     init_modules: tuple = ()
     xla_flags: str = "--xla_cpu_experimental_ynn_fusion_type="
-    reuse_heap_memory: bool = True
+    reuse_heap_memory: bool = False
     allow_config_change: bool = False
 
 

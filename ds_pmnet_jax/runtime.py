@@ -121,9 +121,9 @@ def reuse_heap_memory() -> bool:
     The computed values do not change.
 
     Process-wide and for the rest of the process; call it first thing, before JAX starts its
-    threads. ``train.py`` does (``TrainConfig.reuse_heap_memory``), where every step runs the
-    same program; the one arena makes XLA's multi-threaded compile slower, which a run pays
-    once. ``evaluate.py`` does not: there the heap's fragments raised the peak RSS
+    threads. ``train.py`` does with ``train.reuse_heap_memory=True`` (off by default: see
+    ``TrainConfig``); the one arena makes XLA's multi-threaded compile slower. ``evaluate.py``
+    does not: there the heap's fragments raised the peak RSS
     (``benchmarks/bench_vs_official.py``'s ``*_reuse_heap_memory`` rows) and the forward ran no
     faster. Freed memory is still handed back where the code asks for it
     (:func:`release_freed_memory`). Returns False where the C library is not glibc (nothing is

@@ -297,7 +297,7 @@ def test_resuming_with_another_model_or_data_config_stops_before_config_json_is_
     train_lib._check_resumed_config(changed, workdir)
 
 
-def test_train_sets_the_heap_reuse_before_the_xla_flags_unless_turned_off(tmp_path, monkeypatch):
+def test_train_sets_the_heap_reuse_before_the_xla_flags_when_turned_on(tmp_path, monkeypatch):
     """``train.reuse_heap_memory`` reaches ``runtime.reuse_heap_memory`` (tested in test_runtime.py
     against the kernel's page-fault count) first thing, before JAX's flags and backend."""
     from ds_pmnet_jax import runtime
@@ -309,7 +309,7 @@ def test_train_sets_the_heap_reuse_before_the_xla_flags_unless_turned_off(tmp_pa
     summary = {"step": 0, "skipped": 0, "interrupted": False, "resumed_from": None, "best_step": None,
                "first_step_s": 0.0, "step_s": 0.0}
     monkeypatch.setattr(train_lib, "train_and_evaluate", lambda cfg, workdir: summary)
-    for overrides, expected in (([], ["reuse", "flags"]), (["train.reuse_heap_memory=False"], ["flags"])):
+    for overrides, expected in (([], ["flags"]), (["train.reuse_heap_memory=True"], ["reuse", "flags"])):
         calls.clear()
         assert train_lib.main(["--config", str(SYNTHETIC_CPU), "--workdir", str(tmp_path / "run"), *overrides]) == 0
         assert calls == expected
