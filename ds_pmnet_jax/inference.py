@@ -144,14 +144,18 @@ class _Model:
 # volumes at a time; XLA's MLIR fusion emitters hold far more memory while they compile it than
 # the classic loop emitters do, and their loops are no faster on it. DS-PMNet's forward was
 # laid out (one view at a time, row windows) under XLA's defaults, and the memory-minimising
-# scheduler gives it more temporaries, not fewer. benchmarks/bench_vs_official.py measures
-# both settings (its ``*_xla_defaults`` models).
+# scheduler gives it more temporaries, not fewer; but its reductions and elementwise work (the
+# softmax and expectation over the hypotheses, say) run faster as XLA's own loops than as
+# YNNPACK fusions, so it keeps YNNPACK for its convolutions alone.
+# benchmarks/bench_vs_official.py measures both models' settings against XLA's defaults (its
+# ``*_xla_defaults`` models).
 _MODELS = {
     "PatchmatchNetConfig": _Model(_patchmatchnet_forward, ("depth", "confidence"),
                                   {"xla_cpu_experimental_ynn_fusion_type": "",
                                    "xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED",
                                    "xla_cpu_use_fusion_emitters": False}),
-    "DSPMNetConfig": _Model(_ds_pmnet_forward, ("depth", "confidence", "uncertainty", "flow"), {}),
+    "DSPMNetConfig": _Model(_ds_pmnet_forward, ("depth", "confidence", "uncertainty", "flow"),
+                            {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_CONVOLUTION"}),
 }
 # Each model's own XLA options, by config type name (a view of _MODELS; compile options apply
 # to the jitted forward alone, not to the process).

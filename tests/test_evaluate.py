@@ -3,7 +3,7 @@
 Small and fast: procedural scenes from ``ds_pmnet_jax.data.synthetic`` at 64x80 (exact GT
 depth), PatchmatchNet with the paper weights (``../shared/reference/patchmatchnet``, converted
 with numpy only). Every scene here has the same input shape, so the forward compiles once (and
-twice more in the test of the XLA options).
+twice more in each of the two tests of the models' XLA options).
 
 References: the outputs on disk are compared with an independent route to the same numbers --
 ``TestFolderDataset`` samples run through the forward with the documented key
@@ -399,6 +399,37 @@ def test_predictors_compile_with_their_models_options_and_compute_the_same(weigh
 
 
 @pytest.mark.slow
+def _ynn_fusion_bodies(hlo_text: str) -> list[str]:
+    """The fused computations of the YNNPACK fusions (``kind=kCustom``) of a compiled program."""
+    import re
+
+    bodies = dict(re.findall(r"^(%\S+) .*?\{\n(.*?)\n\}", hlo_text, re.S | re.M))
+    return [bodies[m] for m in re.findall(r"fusion\([^)]*\), kind=kCustom, calls=(%[\w.\-]+)", hlo_text)]
+
+
+def test_ds_pmnet_compiles_with_its_options_and_computes_the_same(scenes):
+    """DS-PMNet's forward with its XLA options (YNNPACK for the convolutions only) against XLA's
+    defaults, with the shipped weights on a synthetic scene: the
+    options reach the compiler (its YNNPACK fusions are all convolutions, where the defaults
+    also make reductions into YNNPACK fusions) and the maps agree."""
+    variables, cfg = checkpoints.load_variables("pretrained:ds_pmnet")
+    tuned = inference.make_predict_fn(cfg)
+    defaults = inference.make_predict_fn(cfg, {})
+    assert tuned.compiler_options == inference.MODEL_COMPILER_OPTIONS["DSPMNetConfig"] != {}
+    s = layouts.TestFolderDataset(scenes["good"], num_views=3)[0]
+    args = (variables, s["images"][None], s["K"][None], s["E"][None], s["depth_range"][None], jax.random.key(3))
+    compiled = {name: jax.jit(p.forward, compiler_options=p.compiler_options or None).lower(*args).compile()
+                for name, p in (("tuned", tuned), ("defaults", defaults))}
+    bodies = {k: _ynn_fusion_bodies(c.as_text()) for k, c in compiled.items()}
+    assert bodies["tuned"] and all(" convolution(" in b and " reduce(" not in b for b in bodies["tuned"])
+    assert any(" reduce(" in b for b in bodies["defaults"])
+    a, b = (compiled[k](*args) for k in ("tuned", "defaults"))
+    assert np.ptp(np.asarray(a["depth"])) > 0.1 * float(np.ptp(np.asarray(s["depth_range"])))  # maps, not constants
+    np.testing.assert_allclose(np.asarray(a["depth"]), np.asarray(b["depth"]), rtol=1e-4)
+    for key in ("confidence", "uncertainty", "flow"):
+        np.testing.assert_allclose(np.asarray(a[key]), np.asarray(b[key]), rtol=1e-4, atol=1e-4, err_msg=key)
+
+
 def test_random_init_runs_end_to_end(scenes, tmp_path):
     a = inference.init_variables(PatchmatchNetConfig(), jax.random.key(0))
     b = inference.init_variables(PatchmatchNetConfig(), jax.random.key(0))
