@@ -97,27 +97,29 @@ def _ds_pmnet_forward(variables, images, K, E, depth_range, key, *, model_config
 
 @functools.cache
 def _xla_takes(name: str, value) -> bool:
-    """Whether this jaxlib's XLA knows the compile option ``name`` (a trivial compile with it:
-    XLA refuses an unknown name). Cached: it is a fact about the installed jaxlib."""
+    """Whether this jaxlib's XLA knows the compile option ``name`` and, for an enum option, its
+    ``value`` (a trivial compile with it: XLA refuses an unknown name or enum value). Cached: it
+    is a fact about the installed jaxlib."""
     try:
         jax.jit(lambda x: x + 1, compiler_options={name: value}).lower(np.float32(0)).compile()
     except Exception as e:  # noqa: BLE001 - jaxlib's error type differs between versions
-        if "No such compile option" in str(e):
+        if "No such compile option" in str(e) or "is not a valid enum value" in str(e):
             return False
         raise
     return True
 
 
 def known_compiler_options(options: dict) -> dict:
-    """``options`` without those this jaxlib's XLA does not know, each dropped one named in a
-    warning: a model's own options are tuning, so an older jaxlib runs the model without them."""
+    """``options`` without those this jaxlib's XLA does not know (the option, or the value of an
+    enum option), each dropped one named in a warning: a model's own options are tuning, so an
+    older or newer jaxlib runs the model without them."""
     kept = {}
     for name, value in options.items():
         if _xla_takes(name, value):
             kept[name] = value
         else:
-            warnings.warn(f"this jaxlib's XLA does not know the compile option {name!r}; compiling without it",
-                          stacklevel=2)
+            warnings.warn(f"this jaxlib's XLA does not know the compile option {name!r} (or its value {value!r}); "
+                          "compiling without it", stacklevel=2)
     return kept
 
 

@@ -396,6 +396,12 @@ def test_predictors_compile_with_their_models_options_and_compute_the_same(weigh
     with pytest.warns(UserWarning, match="xla_no_such_option"):
         kept = inference.known_compiler_options(wanted)
     assert kept == inference.MODEL_COMPILER_OPTIONS["PatchmatchNetConfig"]
+    # So is an enum value it does not know (DS-PMNet's YNNPACK fusion type, say), and a known one is kept.
+    with pytest.warns(UserWarning, match="LIBRARY_FUSION_TYPE_NO_SUCH"):
+        assert inference.known_compiler_options(
+            {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_NO_SUCH"}) == {}
+    assert (inference.known_compiler_options(inference.MODEL_COMPILER_OPTIONS["DSPMNetConfig"])
+            == inference.MODEL_COMPILER_OPTIONS["DSPMNetConfig"])
 
 
 @pytest.mark.slow
