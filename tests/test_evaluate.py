@@ -404,7 +404,6 @@ def test_predictors_compile_with_their_models_options_and_compute_the_same(weigh
             == inference.MODEL_COMPILER_OPTIONS["DSPMNetConfig"])
 
 
-@pytest.mark.slow
 def _ynn_fusion_bodies(hlo_text: str) -> list[str]:
     """The fused computations of the YNNPACK fusions (``kind=kCustom``) of a compiled program."""
     import re
@@ -413,6 +412,7 @@ def _ynn_fusion_bodies(hlo_text: str) -> list[str]:
     return [bodies[m] for m in re.findall(r"fusion\([^)]*\), kind=kCustom, calls=(%[\w.\-]+)", hlo_text)]
 
 
+@pytest.mark.slow
 def test_ds_pmnet_compiles_with_its_options_and_computes_the_same(scenes):
     """DS-PMNet's forward with its XLA options (YNNPACK for the convolutions only) against XLA's
     defaults, with the shipped weights on a synthetic scene: the
@@ -436,6 +436,7 @@ def test_ds_pmnet_compiles_with_its_options_and_computes_the_same(scenes):
         np.testing.assert_allclose(np.asarray(a[key]), np.asarray(b[key]), rtol=1e-4, atol=1e-4, err_msg=key)
 
 
+@pytest.mark.slow
 def test_random_init_runs_end_to_end(scenes, tmp_path):
     a = inference.init_variables(PatchmatchNetConfig(), jax.random.key(0))
     b = inference.init_variables(PatchmatchNetConfig(), jax.random.key(0))
