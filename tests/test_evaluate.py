@@ -20,6 +20,7 @@ import csv
 import io as text_io
 import json
 import pathlib
+import re
 import shutil
 import time
 
@@ -366,6 +367,13 @@ def test_eval_config_and_random_init_shapes(weights):
     assert jax.tree_util.tree_map(lambda a: (a.shape, a.dtype), abstract) == expected
 
 
+def _compiled_by_predictors(predictors: dict, args) -> dict:
+    """Each predictor's program for ``args``, compiled through the jit its calls run (``fn``, with
+    its ``compiler_options``), as ``Predictor`` compiles it ahead of a first call; a call with
+    ``args`` afterwards finds it in JAX's cache."""
+    return {name: p.fn.func.lower(*args, **p.fn.keywords).compile() for name, p in predictors.items()}
+
+
 def test_predictors_compile_with_their_models_options_and_compute_the_same(weights, scenes):
     """The port's forward with its XLA options (inference.MODEL_COMPILER_OPTIONS) against XLA's
     defaults: the options reach the compiler (no YNNPACK fusion is left, the temporaries
@@ -380,8 +388,7 @@ def test_predictors_compile_with_their_models_options_and_compute_the_same(weigh
     assert inference.make_predict_fn(PatchmatchNetConfig(), {}).fn.func is defaults.fn.func is not tuned.fn.func
     s = layouts.TestFolderDataset(scenes["good"], num_views=5)[0]
     args = (weights[1], s["images"][None], s["K"][None], s["E"][None], s["depth_range"][None], jax.random.key(3))
-    compiled = {name: jax.jit(p.forward, compiler_options=p.compiler_options or None).lower(*args).compile()
-                for name, p in (("tuned", tuned), ("defaults", defaults))}
+    compiled = _compiled_by_predictors({"tuned": tuned, "defaults": defaults}, args)
     assert "ynn_fusion" in compiled["defaults"].as_text() and "ynn_fusion" not in compiled["tuned"].as_text()
     temp = {k: c.memory_analysis().temp_size_in_bytes for k, c in compiled.items()}
     assert temp["tuned"] < temp["defaults"], temp
@@ -406,8 +413,6 @@ def test_predictors_compile_with_their_models_options_and_compute_the_same(weigh
 
 def _ynn_fusion_bodies(hlo_text: str) -> list[str]:
     """The fused computations of the YNNPACK fusions (``kind=kCustom``) of a compiled program."""
-    import re
-
     bodies = dict(re.findall(r"^(%\S+) .*?\{\n(.*?)\n\}", hlo_text, re.S | re.M))
     return [bodies[m] for m in re.findall(r"fusion\([^)]*\), kind=kCustom, calls=(%[\w.\-]+)", hlo_text)]
 
@@ -424,12 +429,11 @@ def test_ds_pmnet_compiles_with_its_options_and_computes_the_same(scenes):
     assert tuned.compiler_options == inference.MODEL_COMPILER_OPTIONS["DSPMNetConfig"] != {}
     s = layouts.TestFolderDataset(scenes["good"], num_views=3)[0]
     args = (variables, s["images"][None], s["K"][None], s["E"][None], s["depth_range"][None], jax.random.key(3))
-    compiled = {name: jax.jit(p.forward, compiler_options=p.compiler_options or None).lower(*args).compile()
-                for name, p in (("tuned", tuned), ("defaults", defaults))}
+    compiled = _compiled_by_predictors({"tuned": tuned, "defaults": defaults}, args)
     bodies = {k: _ynn_fusion_bodies(c.as_text()) for k, c in compiled.items()}
     assert bodies["tuned"] and all(" convolution(" in b and " reduce(" not in b for b in bodies["tuned"])
     assert any(" reduce(" in b for b in bodies["defaults"])
-    a, b = (compiled[k](*args) for k in ("tuned", "defaults"))
+    a, b = tuned(*args), defaults(*args)  # the predictors' own calls run the programs checked above
     assert np.ptp(np.asarray(a["depth"])) > 0.1 * float(np.ptp(np.asarray(s["depth_range"])))  # maps, not constants
     np.testing.assert_allclose(np.asarray(a["depth"]), np.asarray(b["depth"]), rtol=1e-4)
     for key in ("confidence", "uncertainty", "flow"):
