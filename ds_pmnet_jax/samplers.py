@@ -337,22 +337,32 @@ def uniform_perturbation(mu: jax.Array, half_range: jax.Array, num: int) -> jax.
     return jnp.clip(mu[:, None] + half_range[:, None] * q[None, :, None, None], 0.0, 1.0)
 
 
-def sorting_network(num: int) -> tuple[tuple[int, int], ...]:
-    """Batcher's odd-even merge sort for ``num`` inputs: compare-exchange pairs ``(i, j)``,
-    ``i < j``, to apply in order (the smaller value goes to ``i``). Any ``num >= 1``; about
-    ``num log2(num)^2 / 4`` pairs (63 for 16, 132 for 24)."""
-    pairs = []
+def sorting_network_layers(num: int) -> tuple[tuple[tuple[int, int], ...], ...]:
+    """Batcher's odd-even merge sort for ``num`` inputs, layer by layer: each layer is a tuple of
+    compare-exchange pairs ``(i, j)``, ``i < j`` (the smaller value goes to ``i``), no input in
+    two pairs of one layer, so a layer's pairs can be applied at once. Any ``num >= 1``; about
+    ``log2(num) (log2(num) + 1) / 2`` layers (10 for 16, 15 for 24 to 32)."""
+    layers = []
     p = 1
     while p < num:
         k = p
         while k >= 1:
+            layer = []
             for j in range(k % p, num - k, 2 * k):
                 for i in range(min(k, num - j - k)):
                     if (i + j) // (2 * p) == (i + j + k) // (2 * p):
-                        pairs.append((i + j, i + j + k))
+                        layer.append((i + j, i + j + k))
+            if layer:
+                layers.append(tuple(layer))
             k //= 2
         p *= 2
-    return tuple(pairs)
+    return tuple(layers)
+
+
+def sorting_network(num: int) -> tuple[tuple[int, int], ...]:
+    """The pairs of :func:`sorting_network_layers`, in the order to apply them one at a time:
+    about ``num log2(num)^2 / 4`` pairs (63 for 16, 132 for 24)."""
+    return tuple(pair for layer in sorting_network_layers(num) for pair in layer)
 
 
 @jax.custom_vjp
@@ -360,19 +370,31 @@ def sort_hypotheses(t: jax.Array) -> jax.Array:
     """Sort a hypothesis stack ``[B, D, H, W]`` ascending along D: the values and the gradient
     of ``jnp.sort(t, axis=1)``.
 
-    Evaluated, it is a sorting network of elementwise ``minimum``/``maximum`` on the D planes,
-    which XLA:CPU fuses into a few loops; its sort of a non-minor axis is a comparison sort per
-    pixel, far slower. The input is stored first:
-    otherwise XLA fuses what makes it (the propagation's gather, say) into the comparators and
-    computes it many times over. Differentiated, it is ``jnp.sort`` itself (each place's
-    cotangent goes to the input that lands there): differentiating the network takes far
-    longer to compile than ``jnp.sort``'s gradient.
+    Evaluated, it is a sorting network, one layer at a time over the whole stack: each layer
+    reads every plane's partner plane (a static gather along D) and keeps the minimum or the
+    maximum, and the stack is stored between layers. XLA:CPU's sort of a non-minor axis is a
+    comparison sort per pixel, far slower. Written as elementwise ``minimum``/``maximum`` on D
+    separate planes, the network became one loop per output plane (XLA:CPU makes no
+    multi-output loops), each recomputing every comparator its plane depends on, which took
+    far more memory and time to compile. The input is stored first too: otherwise
+    XLA fuses what makes it (the propagation's gather, say) into the first layer's two reads.
+    Differentiated, it is ``jnp.sort`` itself (each place's cotangent goes to the input that
+    lands there): differentiating the network takes far longer to compile than ``jnp.sort``'s
+    gradient.
     """
+    num = t.shape[1]
     t = jax.lax.optimization_barrier(t)
-    planes = [t[:, i] for i in range(t.shape[1])]
-    for i, j in sorting_network(len(planes)):
-        planes[i], planes[j] = jnp.minimum(planes[i], planes[j]), jnp.maximum(planes[i], planes[j])
-    return jnp.stack(planes, axis=1)
+    for layer in sorting_network_layers(num):
+        partner = np.arange(num)
+        low = np.zeros((1, num, 1, 1), bool)
+        high = np.zeros((1, num, 1, 1), bool)
+        for i, j in layer:
+            partner[i], partner[j] = j, i
+            low[0, i], high[0, j] = True, True
+        other = t[:, partner]
+        t = jnp.where(low, jnp.minimum(t, other), jnp.where(high, jnp.maximum(t, other), t))
+        t = jax.lax.optimization_barrier(t)
+    return t
 
 
 sort_hypotheses.defvjp(lambda t: jax.vjp(lambda x: jnp.sort(x, axis=1), t), lambda vjp_fn, g: vjp_fn(g))

@@ -356,6 +356,15 @@ def test_sorting_network_sorts_every_binary_input(num):
         assert 0 <= i < j < num
         out[:, i], out[:, j] = np.minimum(out[:, i], out[:, j]), np.maximum(out[:, i], out[:, j])
     np.testing.assert_array_equal(out, np.sort(bits, axis=1))
+    # Layer by layer, each layer's pairs applied at once (as sort_hypotheses applies them): no
+    # input may be in two pairs of one layer.
+    out = bits.copy()
+    for layer in s.sorting_network_layers(num):
+        touched = [k for pair in layer for k in pair]
+        assert len(touched) == len(set(touched))
+        i, j = np.array(layer).T
+        out[:, i], out[:, j] = np.minimum(out[:, i], out[:, j]), np.maximum(out[:, i], out[:, j])
+    np.testing.assert_array_equal(out, np.sort(bits, axis=1))
 
 
 @pytest.mark.parametrize("num", [2, 7, 16, 24, 33, 48])
@@ -378,6 +387,17 @@ def test_sort_hypotheses_values_and_gradient_match_sort(num):
     np.put_along_axis(expected, np.argsort(t, axis=1), w, axis=1)
     np.testing.assert_allclose(np.asarray(grad), expected, rtol=0, atol=0)
     assert len(s.sorting_network(16)) == 63
+    assert [len(s.sorting_network_layers(n)) for n in (16, 24, 32)] == [10, 15, 15]
+
+
+def test_sort_hypotheses_compiles_to_one_minimum_and_maximum_per_layer():
+    # XLA:CPU makes no multi-output loops: the network written plane by plane compiled to one
+    # loop per output plane, each recomputing the comparators its plane depends on (thousands of
+    # them at D = 32), which held about 180 MiB more while the port compiled at 800x600.
+    for num in (16, 32):
+        hlo = jax.jit(s.sort_hypotheses).lower(jnp.zeros((1, num, 8, 8))).compile().as_text()
+        layers = len(s.sorting_network_layers(num))
+        assert hlo.count(" minimum(") <= layers and hlo.count(" maximum(") <= layers, (num, layers)
 
 
 def test_stratified_init_jitted_and_batched():
