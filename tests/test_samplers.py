@@ -393,11 +393,12 @@ def test_sort_hypotheses_values_and_gradient_match_sort(num):
 def test_sort_hypotheses_compiles_to_one_minimum_and_maximum_per_layer():
     # XLA:CPU makes no multi-output loops: the network written plane by plane compiled to one
     # loop per output plane, each recomputing the comparators its plane depends on (thousands of
-    # them at D = 32), which held about 180 MiB more while the port compiled at 800x600.
+    # them at D = 32), which raised the port's compile peak at 800x600 by about 180 MiB.
     for num in (16, 32):
         hlo = jax.jit(s.sort_hypotheses).lower(jnp.zeros((1, num, 8, 8))).compile().as_text()
         layers = len(s.sorting_network_layers(num))
-        assert hlo.count(" minimum(") <= layers and hlo.count(" maximum(") <= layers, (num, layers)
+        counts = (hlo.count(" minimum("), hlo.count(" maximum("))
+        assert all(1 <= c <= layers for c in counts), (num, layers, counts)
 
 
 def test_stratified_init_jitted_and_batched():
