@@ -169,6 +169,17 @@ MODEL_COMPILER_OPTIONS = {kind: model.compiler_options for kind, model in _MODEL
 STORED_RUNS: dict[str, Callable] = {}
 
 
+def compile_ahead(run: Callable, args):
+    """``run``'s program for ``args``, compiled through the jit a call of ``run`` goes through
+    (a jit, or a ``functools.partial`` of one: its ``func`` with its keywords), so a call with
+    ``args`` afterwards finds the executable in JAX's caches. Returns the ``jax.stages.Compiled``,
+    or None for a plain function (a test's stand-in), which has nothing to compile."""
+    jitted, kwargs = (run.func, run.keywords) if isinstance(run, functools.partial) else (run, {})
+    if not hasattr(jitted, "lower"):
+        return None
+    return jitted.lower(*args, **kwargs).compile()
+
+
 @dataclasses.dataclass(frozen=True)
 class Predictor:
     """``predict(variables, images, K, E, depth_range, key) -> dict`` for one model config.
@@ -240,11 +251,7 @@ class Predictor:
                     self.programs_loaded.add(file_key)
                 STORED_RUNS[file_key] = jax.jit(exported.call, compiler_options=self.compiler_options or None)
             run = STORED_RUNS[file_key]
-        # Compiled ahead through the same jit, so the call below finds this executable in JAX's
-        # caches; a test's stand-in (a plain function) has nothing to compile.
-        jitted, kwargs = (run.func, run.keywords) if isinstance(run, functools.partial) else (run, {})
-        if hasattr(jitted, "lower"):
-            jitted.lower(*args, **kwargs).compile()
+        if compile_ahead(run, args) is not None:
             runtime.release_freed_memory()
         return run
 

@@ -368,10 +368,10 @@ def test_eval_config_and_random_init_shapes(weights):
 
 
 def _compiled_by_predictors(predictors: dict, args) -> dict:
-    """Each predictor's program for ``args``, compiled through the jit its calls run (``fn``, with
-    its ``compiler_options``), as ``Predictor`` compiles it ahead of a first call; a call with
-    ``args`` afterwards finds it in JAX's cache."""
-    return {name: p.fn.func.lower(*args, **p.fn.keywords).compile() for name, p in predictors.items()}
+    """Each predictor's program for ``args``, compiled as ``Predictor`` compiles it ahead of a
+    first call (``inference.compile_ahead`` of ``fn``, with its ``compiler_options``); a call
+    with ``args`` afterwards finds it in JAX's cache."""
+    return {name: inference.compile_ahead(p.fn, args) for name, p in predictors.items()}
 
 
 def test_predictors_compile_with_their_models_options_and_compute_the_same(weights, scenes):
