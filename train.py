@@ -3,7 +3,10 @@
 
 import sys
 
-from ds_pmnet_jax.train import main
+from ds_pmnet_jax import huge_pages
 
 if __name__ == "__main__":
+    huge_pages.restart()  # first, before JAX is imported: glibc reads the tunable at process start
+    from ds_pmnet_jax.train import main
+
     sys.exit(main())

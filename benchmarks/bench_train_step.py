@@ -17,6 +17,11 @@ its vector extensions; a measurement during which other processes used the CPU (
 CPU time below ``--min-cpu-share`` of the machine's busy time) is repeated, and the count of
 discarded runs is printed.
 
+Each child runs as its tree's ``train.py`` runs: with transparent huge pages
+(``ds_pmnet_jax.huge_pages``) where the tree has them, with glibc's defaults where it does not.
+``--variant env:DS_PMNET_HUGE_PAGES=0`` measures this tree without them. The table gives the
+minor page faults of a step (median), most of them XLA's temporaries faulted in anew.
+
 ``--profile N`` traces a few steps with ``jax.profiler`` and prints the N XLA operations that
 took the most time, each with the source line and the Flax module path it came from, then the
 time of every operation totalled by pass (forward or backward) and module (``--profile-depth``
@@ -29,6 +34,7 @@ import argparse
 import json
 import os
 import pathlib
+import resource
 import shutil
 import subprocess
 import sys
@@ -149,13 +155,16 @@ def child(args) -> dict:
     # The first step from the same initial state and batch: equal across runs up to float32
     # rounding when the variants compute the same function.
     first = {"loss": float(metrics["loss"]), "grad_norm": float(metrics["grad_norm"])}
-    times = []
+    times, faults = [], []
     for _ in range(args.runs):
+        faults0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
         t0 = time.perf_counter()
         state, metrics = compiled(state, gbatch)
         jax.block_until_ready(metrics)
         times.append(time.perf_counter() - t0)
-    out = {"init_s": init_s, "compile_s": compile_s, "step_s": float(np.median(times)), "times": times, **first}
+        faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults0)
+    out = {"init_s": init_s, "compile_s": compile_s, "step_s": float(np.median(times)), "times": times,
+           "faults": float(np.median(faults)), **first}
     if args.profile:
         trace_dir = pathlib.Path(args.profile_dir) / f"run{os.getpid()}"  # one trace per child
         with jax.profiler.trace(str(trace_dir)):
@@ -172,14 +181,29 @@ def child(args) -> dict:
     return out
 
 
+def child_environment(tree: str, environ, overrides: dict[str, str]) -> dict[str, str]:
+    """The environment of a child measuring ``tree``: as that tree's ``train.py`` runs, with
+    transparent huge pages (``ds_pmnet_jax.huge_pages``) where the tree has them and glibc's
+    defaults where it does not (an older baseline), after the run's ``env:`` assignments."""
+    from ds_pmnet_jax import huge_pages  # this tree's, as main's imports
+
+    env = dict(environ, PYTHONPATH=tree, **overrides)
+
+    env = huge_pages.without(env)
+    if (pathlib.Path(tree) / "ds_pmnet_jax" / "huge_pages.py").is_file():
+        env = huge_pages.environment(env) or env
+    return env
+
+
 def run_child(tree: str, config: str, overrides: list[str], ns) -> dict:
     cmd = [sys.executable, __file__, "--child", "--tree", tree, "--config", config, "--runs", str(ns.runs),
            "--batch", ns.batch]
     cmd += (["--profile", str(ns.profile), "--profile-dir", ns.profile_dir, "--profile-depth", str(ns.profile_depth)]
             if ns.profile else [])
     cmd += ["--cache"] if ns.cache else []
-    cmd += [f"--override={o}" for o in overrides]
-    env = dict(os.environ, PYTHONPATH=tree)
+    env_overrides = dict(o[len("env:"):].split("=", 1) for o in overrides if o.startswith("env:"))
+    cmd += [f"--override={o}" for o in overrides if not o.startswith("env:")]
+    env = child_environment(tree, os.environ, env_overrides)
     for attempt in range(ns.attempts):
         busy0, usage0 = _busy_jiffies(), os.times()
         proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
@@ -205,7 +229,8 @@ def main(argv=None) -> int:
     p.add_argument("--config", default="configs/synthetic_cpu.py")
     p.add_argument("--override", action="append", default=[], help="a config override for every run")
     p.add_argument("--variant", action="append", default=[],
-                   help="another run of this tree with these overrides (comma-separated key=value)")
+                   help="another run of this tree with these overrides (comma-separated key=value; "
+                   "env:NAME=VALUE sets an environment variable, e.g. env:DS_PMNET_HUGE_PAGES=0)")
     p.add_argument("--baseline-tree", default="", help="a checkout to measure first, as the baseline")
     p.add_argument("--runs", type=int, default=5, help="timed steps after the first (median)")
     p.add_argument("--rounds", type=int, default=1,
@@ -265,16 +290,18 @@ def main(argv=None) -> int:
         results.append(dict(rs[0], label=label, step_s=float(np.median(steps)), round_steps=steps,
                             compile_s=float(np.median([r["compile_s"] for r in rs])),
                             init_s=float(np.median([r["init_s"] for r in rs])),
+                            faults=float(np.median([r["faults"] for r in rs])),
                             discarded=sum(r["discarded"] for r in rs), noisy=any(r.get("noisy") for r in rs)))
     base = results[0]
     print(f"| run | state init (s) | compile (s) | step (s, median of {ns.runs}; of the rounds' medians) "
-          "| speed-up | first loss | first grad norm | discarded |")
-    print("|---|---|---|---|---|---|---|---|")
+          "| speed-up | page faults per step | first loss | first grad norm | discarded |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in results:
         noisy = " (noisy)" if r.get("noisy") else ""
         spread = f" ({min(r['round_steps']):.3f}-{max(r['round_steps']):.3f})" if ns.rounds > 1 else ""
         print(f"| {r['label']} | {r['init_s']:.1f} | {r['compile_s']:.1f} | {r['step_s']:.3f}{spread}{noisy} | "
-              f"{base['step_s'] / r['step_s']:.2f}x | {r['loss']:.6g} | {r['grad_norm']:.6g} | {r['discarded']} |")
+              f"{base['step_s'] / r['step_s']:.2f}x | {r['faults']:,.0f} | {r['loss']:.6g} | {r['grad_norm']:.6g} | "
+              f"{r['discarded']} |")
     for r in results:
         if "profile" in r:
             total = sum(x["ms"] for x in r["profile"])

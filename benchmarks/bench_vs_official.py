@@ -13,7 +13,11 @@ model's XLA options, as ``evaluate.py`` does (``inference.MODEL_COMPILER_OPTIONS
 ``patchmatchnet_keep_freed_memory`` one that skips ``runtime.release_freed_memory()`` after the
 compile (which ``inference.Predictor`` calls before a first run). ``patchmatchnet_reuse_heap_memory``
 and ``ds_pmnet_reuse_heap_memory`` add rows with glibc's malloc set as training sets it
-(``runtime.reuse_heap_memory``; ``evaluate.py`` keeps glibc's defaults).
+(``runtime.reuse_heap_memory``; ``evaluate.py`` keeps glibc's defaults). Every process runs with
+glibc's defaults, as ``evaluate.py`` and the official code run; ``official_huge_pages``,
+``patchmatchnet_huge_pages`` and ``ds_pmnet_huge_pages`` add rows with transparent huge pages, as
+``train.py`` restarts itself with them (``ds_pmnet_jax.huge_pages``; the ratios are always to the
+``official`` row).
 
 Inputs: DTU scan24 (``../shared/data/dtu_scan24``), reference view 0 with sources 1, 10, 9, 12,
 batch 1, as our :class:`SceneReader` reads them: the 800x600 JPEGs as they are, resized with
@@ -62,14 +66,18 @@ ROOT = bench_patchmatchnet.REPO_ROOT
 REFERENCE = bench_patchmatchnet.SHARED / "reference" / "patchmatchnet"
 DEFAULT_OFFICIAL = REFERENCE / "official_code_c6d2dce"
 MODELS = ("official", "patchmatchnet", "ds_pmnet", "patchmatchnet_xla_defaults", "ds_pmnet_xla_defaults",
-          "patchmatchnet_keep_freed_memory", "patchmatchnet_reuse_heap_memory", "ds_pmnet_reuse_heap_memory")
+          "patchmatchnet_keep_freed_memory", "patchmatchnet_reuse_heap_memory", "ds_pmnet_reuse_heap_memory",
+          "official_huge_pages", "patchmatchnet_huge_pages", "ds_pmnet_huge_pages")
 LABELS = {"official": "official PatchmatchNet (torch)", "patchmatchnet": "our PatchmatchNet port (JAX)",
           "ds_pmnet": "our DS-PMNet (JAX)",
           "patchmatchnet_xla_defaults": "our PatchmatchNet port (JAX), XLA's default options",
           "ds_pmnet_xla_defaults": "our DS-PMNet (JAX), XLA's default options",
           "patchmatchnet_keep_freed_memory": "our PatchmatchNet port (JAX), the compiler's freed memory kept",
           "patchmatchnet_reuse_heap_memory": "our PatchmatchNet port (JAX), freed heap memory reused",
-          "ds_pmnet_reuse_heap_memory": "our DS-PMNet (JAX), freed heap memory reused"}
+          "ds_pmnet_reuse_heap_memory": "our DS-PMNet (JAX), freed heap memory reused",
+          "official_huge_pages": "official PatchmatchNet (torch), transparent huge pages",
+          "patchmatchnet_huge_pages": "our PatchmatchNet port (JAX), transparent huge pages",
+          "ds_pmnet_huge_pages": "our DS-PMNet (JAX), transparent huge pages"}
 # eval.sh's DTU settings, listed stage 1, 2, 3 as the official code takes them.
 EVAL_SH_DTU = {"patchmatch_interval_scale": [0.005, 0.0125, 0.025], "propagation_range": [6, 4, 2],
                "patchmatch_iteration": [1, 2, 2], "patchmatch_num_sample": [8, 8, 16],
@@ -303,16 +311,26 @@ def measure(cmd: list[str], ns, env: dict) -> dict:
     return result
 
 
+def child_environment(model: str, environ: dict) -> dict:
+    """A model's process environment: glibc's defaults, as ``evaluate.py`` and the official code
+    run; the ``*_huge_pages`` rows with transparent huge pages, as ``train.py`` restarts itself
+    (``ds_pmnet_jax.huge_pages``)."""
+    from ds_pmnet_jax import huge_pages  # standard library only: no JAX in this parent
+
+    plain = huge_pages.without(environ)
+    return (huge_pages.environment(plain) or plain) if model.endswith("_huge_pages") else plain
+
+
 def table(results: list[dict], ns, cpu: str) -> str:
     official = {r["size"]: r for r in results if r["model"] == "official"}
 
     def cell(r, key, fmt):
         ref = official.get(r["size"], {}).get(key)
-        ratio = f"{r[key] / ref:.2f}" if ref and r["model"] != "official" else ""
+        ratio = f"{r[key] / ref:.2f}" if ref and r["model"] != "official" else ""  # ratios to the official as run
         return f"{r[key]:{fmt}} | {ratio}"
 
     def flops(r):  # the official's arithmetic is our port's: the same network
-        gflop = ports.get(r["size"]) if r["model"] == "official" else r.get("gflop")
+        gflop = ports.get(r["size"]) if r["model"].startswith("official") else r.get("gflop")
         return f"{gflop:.1f} | {gflop / r['median_s']:.1f}" if gflop else " | "
 
     ports = {r["size"]: r["gflop"] for r in results if r["model"].startswith("patchmatchnet") and r.get("gflop")}
@@ -370,11 +388,11 @@ def main(argv=None) -> int:
     ns = p.parse_args(argv)
     if ns.child:
         _pin(ns.threads)
-        print(json.dumps(official_child(ns) if ns.child == "official" else ours_child(ns)))
+        print(json.dumps(official_child(ns) if ns.child.startswith("official") else ours_child(ns)))
         return 0
 
     models = [m for m in MODELS if m in ns.models.split(",")]
-    if "official" in models:
+    if any(m.startswith("official") for m in models):
         if not ns.official or not (pathlib.Path(ns.official) / "models" / "net.py").is_file():
             p.error(f"--official {ns.official}: not a PatchmatchNet checkout (git clone "
                     "https://github.com/FangjinhuaWang/PatchmatchNet; git checkout c6d2dce)")
@@ -394,11 +412,12 @@ def main(argv=None) -> int:
             write_inputs(width, height, inputs)
             for model in models:
                 print(f"{size}: {LABELS[model]}...", file=sys.stderr, flush=True)
-                python = ns.official_python if model == "official" else sys.executable
+                official = model.startswith("official")
+                python = ns.official_python if official else sys.executable
                 cmd = [python, __file__, "--child", model, "--inputs", str(inputs), "--runs", str(ns.runs),
                        "--threads", str(ns.threads)]
-                cmd += ["--official", ns.official, "--official-ckpt", ns.official_ckpt] if model == "official" else []
-                r = measure(cmd, ns, env)
+                cmd += ["--official", ns.official, "--official-ckpt", ns.official_ckpt] if official else []
+                r = measure(cmd, ns, child_environment(model, env))
                 r.update(model=model, size=size)
                 results.append(r)
     text = table(results, ns, cpu)

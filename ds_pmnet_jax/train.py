@@ -54,8 +54,8 @@ import numpy as np
 from tqdm import tqdm
 
 from ds_pmnet_jax import config as config_lib
+from ds_pmnet_jax import huge_pages, quiet, run_log, runtime, training, viz
 from ds_pmnet_jax import metrics as metrics_lib
-from ds_pmnet_jax import quiet, run_log, runtime, training, viz
 from ds_pmnet_jax.data import io, layouts, pipeline, synthetic
 from ds_pmnet_jax.experiment import ExperimentConfig
 from ds_pmnet_jax.models import build_model
@@ -676,4 +676,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    huge_pages.restart()  # glibc reads the tunable at process start
     sys.exit(main())

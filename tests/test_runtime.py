@@ -1,4 +1,5 @@
-"""ds_pmnet_jax.runtime: XLA options added before JAX starts, without overriding the user's."""
+"""ds_pmnet_jax.runtime: XLA options added before JAX starts, without overriding the user's; glibc's heap
+settings; ds_pmnet_jax.huge_pages: the restart with transparent huge pages."""
 
 import json
 import os
@@ -7,7 +8,7 @@ import sys
 
 import pytest
 
-from ds_pmnet_jax import runtime
+from ds_pmnet_jax import huge_pages, runtime
 
 PROBE = """
 import json, os, warnings
@@ -108,25 +109,26 @@ print(json.dumps({"start": start, "held": held, "after": rss_mib(), "released": 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc_trim and /proc are Linux's")
 def test_release_freed_memory_hands_freed_heap_pages_back_to_the_os():
-    out = subprocess.run([sys.executable, "-c", RELEASE_PROBE], capture_output=True, text=True, check=True)
+    out = subprocess.run([sys.executable, "-c", RELEASE_PROBE], env=huge_pages.without(os.environ), capture_output=True,
+                         text=True, check=True)
     got = json.loads(out.stdout.strip().splitlines()[-1])
     assert got["released"]
     assert got["held"] - got["start"] > 200, got  # freed, but still resident
     assert got["held"] - got["after"] > 200, got  # handed back
 
 
-REUSE_PROBE = """
-import ctypes, json, resource, sys, threading
-from ds_pmnet_jax import runtime
-applied = runtime.reuse_heap_memory() if sys.argv[1] == "reuse" else None
+# Touches a block the size of a program's temporaries 3 times (allocated, touched, freed) on
+# another thread, as XLA's runs allocate, and lists the page faults of each touch.
+TOUCH_BLOCKS = """
+import ctypes, resource, threading
 libc = ctypes.CDLL(None)
 libc.malloc.restype, libc.malloc.argtypes = ctypes.c_void_p, [ctypes.c_size_t]
 libc.free.argtypes = [ctypes.c_void_p]
 size = 256 * 2**20
 faults = []
 
-def run():  # on another thread, as XLA's runs allocate
-    for _ in range(3):  # one block the size of a program's temporaries, touched, freed, again
+def run():
+    for _ in range(3):
         b = libc.malloc(size)
         before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
         ctypes.memset(b, 1, size)
@@ -136,6 +138,13 @@ def run():  # on another thread, as XLA's runs allocate
 t = threading.Thread(target=run)
 t.start()
 t.join()
+"""
+
+REUSE_PROBE = """
+import json, sys
+from ds_pmnet_jax import runtime
+applied = runtime.reuse_heap_memory() if sys.argv[1] == "reuse" else None
+""" + TOUCH_BLOCKS + """
 print(json.dumps({"applied": applied, "faults": faults, "released": runtime.release_freed_memory()}))
 """
 
@@ -143,7 +152,9 @@ print(json.dumps({"applied": applied, "faults": faults, "released": runtime.rele
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt and page-fault counts are Linux's")
 def test_reused_heap_memory_is_touched_again_without_page_faults():
     def probe(mode):
-        out = subprocess.run([sys.executable, "-c", REUSE_PROBE, mode], capture_output=True, text=True, check=True)
+        # glibc's defaults, whatever GLIBC_TUNABLES this session was started with.
+        out = subprocess.run([sys.executable, "-c", REUSE_PROBE, mode], env=huge_pages.without(os.environ),
+                             capture_output=True, text=True, check=True)
         return json.loads(out.stdout.strip().splitlines()[-1])
 
     pages = 256 * 2**20 // os.sysconf("SC_PAGE_SIZE")
@@ -154,3 +165,65 @@ def test_reused_heap_memory_is_touched_again_without_page_faults():
     assert reuse["applied"] is True
     assert reuse["faults"][0] > 0.9 * pages, reuse
     assert max(reuse["faults"][1:]) < 0.01 * pages, reuse
+
+
+HUGE_PAGES_PROBE = """
+import json, os, sys
+from ds_pmnet_jax import huge_pages
+if sys.argv[1] == "restart":
+    huge_pages.restart()  # re-executes this same command line with the tunable
+""" + TOUCH_BLOCKS + """
+print(json.dumps({"faults": faults, "tunables": os.environ.get("GLIBC_TUNABLES"), "argv": sys.argv[1:]}))
+"""
+
+
+def _huge_pages_probe(mode: str, env: dict) -> dict:
+    out = subprocess.run([sys.executable, "-c", HUGE_PAGES_PROBE, mode, "kept"], env=env, capture_output=True,
+                         text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_huge_pages_environment_adds_the_tunable_once_and_keeps_the_users_choices(tmp_path):
+    modes = {}
+    for name, text in (("madvise", "always [madvise] never\n"), ("always", "[always] madvise never\n"),
+                       ("never", "always madvise [never]\n")):
+        modes[name] = tmp_path / name
+        modes[name].write_text(text)
+    assert [huge_pages.transparent_huge_pages_mode(p) for p in modes.values()] == ["madvise", "always", "never"]
+    assert huge_pages.transparent_huge_pages_mode(tmp_path / "missing") is None
+    version = os.confstr("CS_GNU_LIBC_VERSION") if hasattr(os, "confstr") else ""
+    if not version.startswith("glibc") or tuple(int(v) for v in version.split()[1].split(".")[:2]) < (2, 35):
+        assert huge_pages.environment({}, thp_path=modes["madvise"]) is None  # nothing glibc would read
+        return
+    add = huge_pages.environment
+    assert add({"A": "1"}, thp_path=modes["madvise"]) == {"A": "1", "GLIBC_TUNABLES": "glibc.malloc.hugetlb=1"}
+    assert add({}, thp_path=modes["always"])["GLIBC_TUNABLES"] == "glibc.malloc.hugetlb=1"
+    both = add({"GLIBC_TUNABLES": "glibc.malloc.arena_max=2"}, thp_path=modes["madvise"])["GLIBC_TUNABLES"]
+    assert both == "glibc.malloc.arena_max=2:glibc.malloc.hugetlb=1"
+    assert huge_pages.without({"GLIBC_TUNABLES": both}) == {"GLIBC_TUNABLES": "glibc.malloc.arena_max=2"}
+    assert huge_pages.without({"GLIBC_TUNABLES": huge_pages.TUNABLE, "B": "2"}) == {"B": "2"}
+    assert add({"GLIBC_TUNABLES": "glibc.malloc.hugetlb=0"}, thp_path=modes["madvise"]) is None  # the user's
+    assert add({"GLIBC_TUNABLES": "glibc.malloc.hugetlb=1"}, thp_path=modes["madvise"]) is None  # set already
+    assert add({"DS_PMNET_HUGE_PAGES": "0"}, thp_path=modes["madvise"]) is None
+    assert add({}, thp_path=modes["never"]) is None and add({}, thp_path=tmp_path / "missing") is None
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's tunables and page-fault counts are Linux's")
+def test_a_restart_with_huge_pages_faults_a_large_block_in_by_2_mib():
+    """The restart re-executes the same command line with the tunable; a 256 MiB block touched on
+    a thread then takes at most a few hundred faults, where glibc's defaults take one per page."""
+    plain_env = huge_pages.without(dict(os.environ, DS_PMNET_HUGE_PAGES="1"))
+    if huge_pages.environment(plain_env) is None:  # this machine's glibc or kernel has no such pages
+        assert huge_pages.transparent_huge_pages_mode() not in ("always", "madvise") or \
+            (huge_pages.glibc_version() or (0, 0)) < (2, 35)
+        got = _huge_pages_probe("restart", plain_env)
+        assert got["tunables"] is None and got["argv"] == ["restart", "kept"]
+        return
+    pages = 256 * 2**20 // os.sysconf("SC_PAGE_SIZE")
+    plain = _huge_pages_probe("plain", plain_env)
+    restarted = _huge_pages_probe("restart", plain_env)
+    off = _huge_pages_probe("restart", dict(plain_env, DS_PMNET_HUGE_PAGES="0"))
+    assert min(plain["faults"]) > 0.9 * pages and plain["tunables"] is None, plain
+    assert restarted["tunables"] == huge_pages.TUNABLE and restarted["argv"] == ["restart", "kept"], restarted
+    assert max(restarted["faults"]) < 0.01 * pages, restarted
+    assert off["tunables"] is None and min(off["faults"]) > 0.9 * pages, off
