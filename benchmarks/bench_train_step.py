@@ -187,12 +187,8 @@ def child_environment(tree: str, environ, overrides: dict[str, str]) -> dict[str
     defaults where it does not (an older baseline), after the run's ``env:`` assignments."""
     from ds_pmnet_jax import huge_pages  # this tree's, as main's imports
 
-    env = dict(environ, PYTHONPATH=tree, **overrides)
-
-    env = huge_pages.without(env)
-    if (pathlib.Path(tree) / "ds_pmnet_jax" / "huge_pages.py").is_file():
-        env = huge_pages.environment(env) or env
-    return env
+    return huge_pages.setting(dict(environ, PYTHONPATH=tree, **overrides),
+                              (pathlib.Path(tree) / "ds_pmnet_jax" / "huge_pages.py").is_file())
 
 
 def run_child(tree: str, config: str, overrides: list[str], ns) -> dict:

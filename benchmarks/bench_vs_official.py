@@ -317,8 +317,7 @@ def child_environment(model: str, environ: dict) -> dict:
     (``ds_pmnet_jax.huge_pages``)."""
     from ds_pmnet_jax import huge_pages  # standard library only: no JAX in this parent
 
-    plain = huge_pages.without(environ)
-    return (huge_pages.environment(plain) or plain) if model.endswith("_huge_pages") else plain
+    return huge_pages.setting(environ, model.endswith("_huge_pages"))
 
 
 def table(results: list[dict], ns, cpu: str) -> str:

@@ -80,6 +80,13 @@ def without(environ: dict[str, str]) -> dict[str, str]:
     return environ
 
 
+def setting(environ: dict[str, str], on: bool) -> dict[str, str]:
+    """A copy of ``environ`` with the tunable where ``on`` (and :func:`environment` adds it),
+    without it otherwise: a child process's environment, huge pages on or off."""
+    plain = without(environ)
+    return (environment(plain) or plain) if on else plain
+
+
 def restart() -> None:
     """Re-execute this process with :func:`environment`'s tunable where it is missing.
 

@@ -202,6 +202,7 @@ def test_huge_pages_environment_adds_the_tunable_once_and_keeps_the_users_choice
     assert both == "glibc.malloc.arena_max=2:glibc.malloc.hugetlb=1"
     assert huge_pages.without({"GLIBC_TUNABLES": both}) == {"GLIBC_TUNABLES": "glibc.malloc.arena_max=2"}
     assert huge_pages.without({"GLIBC_TUNABLES": huge_pages.TUNABLE, "B": "2"}) == {"B": "2"}
+    assert huge_pages.setting({"GLIBC_TUNABLES": both}, on=False) == {"GLIBC_TUNABLES": "glibc.malloc.arena_max=2"}
     assert add({"GLIBC_TUNABLES": "glibc.malloc.hugetlb=0"}, thp_path=modes["madvise"]) is None  # the user's
     assert add({"GLIBC_TUNABLES": "glibc.malloc.hugetlb=1"}, thp_path=modes["madvise"]) is None  # set already
     assert add({"DS_PMNET_HUGE_PAGES": "0"}, thp_path=modes["madvise"]) is None
