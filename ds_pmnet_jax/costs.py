@@ -63,7 +63,8 @@ def per_pixel(x: jax.Array, layout: str) -> jax.Array:
 
 def view_correlation(ref_features: jax.Array, src_features: jax.Array, depth: jax.Array, K_ref: jax.Array,
                      E_ref: jax.Array, K_src: jax.Array, E_src: jax.Array, groups: int, *,
-                     layout: str = "groups_last", min_z: float = 1e-3, channel_planes: bool = False) -> jax.Array:
+                     layout: str = "groups_last", min_z: float = 1e-3, channel_planes: bool = False,
+                     stacked_taps: bool = False) -> jax.Array:
     """One source view's matching cost: its features warped to every per-pixel hypothesis
     (``geometry.warp_features``, or ``warp_feature_planes`` with the groups first; zeros
     outside its image) and correlated group-wise with the reference.
@@ -79,6 +80,9 @@ def view_correlation(ref_features: jax.Array, src_features: jax.Array, depth: ja
         (``geometry.warp_feature_planes``): the same values, faster where the feature map is
         larger than the cache, slower (and longer to compile) where it is small and has many
         channels. Ignored with the groups last.
+      stacked_taps: the channel-row warp gathers its four bilinear taps as one array
+        (``geometry.bilinear_sample``'s speed setting for differentiation). Ignored with
+        ``channel_planes``.
 
     Returns:
       ``[B, D, H, W, G]`` (groups last) or ``[B, G, D, H, W]`` (groups first).
@@ -86,7 +90,8 @@ def view_correlation(ref_features: jax.Array, src_features: jax.Array, depth: ja
     if layout == "groups_first" and channel_planes:
         planes, _ = geometry.warp_feature_planes(src_features, depth, K_ref, E_ref, K_src, E_src, min_z=min_z)
     else:
-        warped, _ = geometry.warp_features(src_features, depth, K_ref, E_ref, K_src, E_src, min_z=min_z, xnp=jnp)
+        warped, _ = geometry.warp_features(src_features, depth, K_ref, E_ref, K_src, E_src, min_z=min_z,
+                                           stacked_taps=stacked_taps, xnp=jnp)
         if layout != "groups_first":
             return groupwise_correlation(ref_features, warped, groups)
         planes = [warped[..., c] for c in range(warped.shape[-1])]
@@ -96,7 +101,8 @@ def view_correlation(ref_features: jax.Array, src_features: jax.Array, depth: ja
 
 
 def add_weighted_view(carry, ref_features, src_features, depth, K_ref, E_ref, K_src, E_src, groups: int,
-                      weight_net, *, layout: str = "groups_last", min_z: float = 1e-3, channel_planes: bool = False):
+                      weight_net, *, layout: str = "groups_last", min_z: float = 1e-3, channel_planes: bool = False,
+                      stacked_taps: bool = False):
     """One source view of the view-weighted cost ``sum_i w_i S_i / (sum_i w_i + eps)``: the body
     of both models' loops over the source views (DS-PMNet's ``nn.scan``, PatchmatchNet's
     Python loop).
@@ -104,8 +110,8 @@ def add_weighted_view(carry, ref_features, src_features, depth, K_ref, E_ref, K_
     Args:
       carry: ``(sum_i w_i S_i, sum_i w_i [B, H, W])`` so far; ``(0.0, 0.0)`` (or zeros) before
         the first view.
-      ref_features, src_features, depth, K_ref, E_ref, K_src, E_src, groups, layout, min_z, channel_planes:
-        as for :func:`view_correlation`, which gives ``S_i``.
+      ref_features, src_features, depth, K_ref, E_ref, K_src, E_src, groups, layout, min_z, channel_planes,
+      stacked_taps: as for :func:`view_correlation`, which gives ``S_i``.
       weight_net: ``S_i -> (w_i [B, H, W], aux)``, the view-weight net (DS-PMNet's visibility,
         PatchmatchNet's pixel-wise weight or its stored weights); ``aux`` is passed through.
 
@@ -113,7 +119,7 @@ def add_weighted_view(carry, ref_features, src_features, depth, K_ref, E_ref, K_
       ``(new carry, (w_i, aux))``; :func:`weighted_view_mean` of the last carry is the cost.
     """
     cost = view_correlation(ref_features, src_features, depth, K_ref, E_ref, K_src, E_src, groups, layout=layout,
-                            min_z=min_z, channel_planes=channel_planes)
+                            min_z=min_z, channel_planes=channel_planes, stacked_taps=stacked_taps)
     weight, aux = weight_net(cost)
     sum_cost, sum_weight = carry
     return (sum_cost + per_pixel(weight, layout) * cost, sum_weight + weight), (weight, aux)

@@ -191,7 +191,7 @@ def _bilinear_taps(x: Array, y: Array, height: int, width: int, dtype, xnp) -> l
 
 
 def bilinear_sample(
-    image: Array, coords: Array, *, padding: str = "zeros", xnp=None
+    image: Array, coords: Array, *, padding: str = "zeros", stacked_taps: bool = False, xnp=None
 ) -> tuple[Array, Array]:
     """Bilinearly sample an image at pixel coordinates.
 
@@ -201,6 +201,12 @@ def bilinear_sample(
       padding: ``"zeros"`` -- each of the four taps outside the image contributes zero (the
         behaviour of ``grid_sample(padding_mode='zeros')``); ``"border"`` -- coordinates are
         clamped to ``[0, W-1] x [0, H-1]`` first.
+      stacked_taps: JAX only: gather the four taps as one ``[..., 4, C]`` array and sum it over
+        the tap axis. The same values (to float32 rounding: another summation order), a speed
+        setting for differentiation: the gradient is then one channel reduction (the taps'
+        weights) and one scatter (the image), where four separate taps make XLA:CPU recompute
+        the incoming gradient in each of their eight reductions and scatters. Evaluated inside
+        fused consumers (inference) it is much slower, so the default keeps the taps separate.
 
     Returns:
       ``(values [..., C], inside [...])``. ``inside`` is True where the sample point lies in
@@ -219,8 +225,13 @@ def bilinear_sample(
     # Gathering whole channel rows of the flattened image by one clipped index: a gather on
     # one axis, which XLA:CPU runs faster than indexing [row, col].
     flat = image.reshape((height * width,) + image.shape[2:])
+    taps = _bilinear_taps(x, y, height, width, image.dtype, xnp)
+    if stacked_taps and xnp is not np:
+        index = jnp.stack([index for index, _ in taps], axis=-1)
+        weight = jnp.stack([w for _, w in taps], axis=-1)[..., None]  # broadcast over the channels
+        return jnp.sum(flat.at[index].get(mode="promise_in_bounds") * weight, axis=-2), inside
     out = 0.0
-    for index, w in _bilinear_taps(x, y, height, width, image.dtype, xnp):
+    for index, w in taps:
         tap = flat[index] if xnp is np else flat.at[index].get(mode="promise_in_bounds")
         out = out + tap * w[..., None]
     return out, inside
@@ -249,13 +260,15 @@ def bilinear_sample_planes(image: Array, coords: Array) -> tuple[list[Array], Ar
     return out, inside
 
 
-def bilinear_sample_batch(image: Array, coords: Array, *, padding: str = "zeros", xnp=None):
+def bilinear_sample_batch(image: Array, coords: Array, *, padding: str = "zeros", stacked_taps: bool = False,
+                          xnp=None):
     """:func:`bilinear_sample` over a leading batch axis: image ``[B, H, W, C]``, coords ``[B, ..., 2]``."""
     xnp = get_xnp(image, coords, xnp=xnp)
     if xnp is np:
         results = [bilinear_sample(i, c, padding=padding, xnp=np) for i, c in zip(image, coords)]
         return np.stack([r[0] for r in results]), np.stack([r[1] for r in results])
-    return jax.vmap(lambda i, c: bilinear_sample(i, c, padding=padding, xnp=jnp))(image, coords)
+    return jax.vmap(lambda i, c: bilinear_sample(i, c, padding=padding, stacked_taps=stacked_taps, xnp=jnp))(
+        image, coords)
 
 
 def warp_feature_planes(src_features: Array, depth: Array, K_ref: Array, E_ref: Array, K_src: Array, E_src: Array,
@@ -352,6 +365,7 @@ def warp_features(
     E_src: Array,
     *,
     min_z: float = 1e-3,
+    stacked_taps: bool = False,
     xnp=None,
 ) -> tuple[Array, Array]:
     """Warp source features into the reference view at every per-pixel depth hypothesis.
@@ -365,6 +379,7 @@ def warp_features(
       depth: ``[B, D, H, W]`` reference depth hypotheses.
       K_ref, K_src: ``[B, 3, 3]`` intrinsics at the two maps' resolutions.
       E_ref, E_src: ``[B, 4, 4]`` world->camera extrinsics.
+      stacked_taps: :func:`bilinear_sample`'s speed setting (for training).
 
     Returns:
       ``(warped [B, D, H, W, C], valid [B, D, H, W])``; ``valid`` means in front of the source
@@ -372,5 +387,5 @@ def warp_features(
     """
     xnp = get_xnp(src_features, depth, K_ref, E_ref, K_src, E_src, xnp=xnp)
     coords, in_front = reproject_hypotheses(depth, K_ref, E_ref, K_src, E_src, min_z=min_z, xnp=xnp)
-    warped, inside = bilinear_sample_batch(src_features, coords, padding="zeros", xnp=xnp)
+    warped, inside = bilinear_sample_batch(src_features, coords, padding="zeros", stacked_taps=stacked_taps, xnp=xnp)
     return warped, in_front & inside

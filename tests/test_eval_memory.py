@@ -11,11 +11,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from ds_pmnet_jax.models.ds_pmnet import DSPMNetConfig
 from ds_pmnet_jax.modules.features import FeaturePyramid, features_per_view
 from ds_pmnet_jax.modules.matcher import (
     ROW_TILE_HALO,
     ProbabilisticMatcher,
     matcher_by_row_tiles,
+    resolve_warp_taps,
     row_tiles,
     window_rows,
 )
@@ -106,6 +108,47 @@ def test_matcher_layouts_compute_the_same_function():
         np.testing.assert_allclose(got[key], want[key], atol=1e-5, err_msg=f"train {key}")
     for a, b in zip(jax.tree_util.tree_leaves(got_upd), jax.tree_util.tree_leaves(want_upd)):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_stacked_warp_taps_compute_the_same_training_step_with_one_gather_per_view():
+    """Training's stacked bilinear taps ("auto" with train=True) give the outputs, BatchNorm
+    updates and gradients of separate taps, and the program gathers one stack of 4 rows per
+    source view where separate taps gather 4 times; inference keeps separate taps."""
+    assert [resolve_warp_taps(w, t) for w in ("auto", "separate", "stacked") for t in (False, True)] == [
+        False, True, False, False, True, True]
+    with pytest.raises(ValueError, match="warp_taps"):
+        resolve_warp_taps("rows", True)
+    with pytest.raises(ValueError, match="warp_taps"):
+        DSPMNetConfig(warp_taps="rows")
+    kwargs = dict(groups=4, uncertainty_channels=(8, 4), regulariser_channels=4)
+    inputs = _matcher_inputs(seed=9)
+    variables = _perturb(ProbabilisticMatcher(**kwargs).init(jax.random.key(0), *inputs))
+    cot = jax.random.normal(jax.random.key(4), inputs[2].shape[:1] + inputs[2].shape[2:])
+
+    def step(warp_taps):
+        module = ProbabilisticMatcher(**kwargs, warp_taps=warp_taps)
+
+        def loss(variables, ref, src, t):
+            out, updates = module.apply(variables, ref, src, t, *inputs[3:], True, mutable=["batch_stats"])
+            return jnp.sum(out["t"] * cot) + jnp.sum(out["e_sigma2"]), (out, updates)
+
+        return jax.grad(loss, argnums=(0, 1, 2, 3), has_aux=True), module
+
+    (grads, (out, updates)), (want_grads, (want, want_updates)) = (
+        step(w)[0](variables, *inputs[:3]) for w in ("auto", "separate"))
+    for key in want:
+        np.testing.assert_allclose(out[key], want[key], rtol=1e-5, atol=1e-6, err_msg=key)
+    for a, b in zip(jax.tree_util.tree_leaves((grads, updates)), jax.tree_util.tree_leaves((want_grads, want_updates))):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+    assert float(jnp.abs(grads[3]).max()) > 0  # the hypotheses' gradient flows through the taps' weights
+    rows = re.compile(rf"slice_sizes=\([1, ]*{inputs[0].shape[-1]}\)")  # a whole channel row per index
+
+    def gathers(warp_taps, train):  # in the source-view loop's body, traced once
+        module = ProbabilisticMatcher(**kwargs, warp_taps=warp_taps)
+        fn = lambda *a: module.apply(variables, *a, train, mutable=["batch_stats"])  # noqa: E731
+        return len(rows.findall(str(jax.make_jaxpr(fn)(*inputs))))
+
+    assert (gathers("separate", True), gathers("auto", True), gathers("auto", False)) == (4, 1, 4)
 
 
 def test_features_per_view_is_the_batched_pyramid():

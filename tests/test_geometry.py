@@ -141,6 +141,12 @@ def test_warp_equals_naive_per_pixel_loop():
     np.testing.assert_array_equal(np.asarray(valid), expected_valid)
     assert expected_valid.mean() > 0.2  # the case exercises both inside and outside samples
     assert (~expected_valid).mean() > 0.05
+    # The four taps gathered as one stack (training's form): the same values and mask.
+    stacked, valid_stacked = g.warp_features(
+        jnp.asarray(feats), jnp.asarray(depth), jnp.asarray(Ks, jnp.float32), jnp.asarray(E_ref, jnp.float32),
+        jnp.asarray(Ks, jnp.float32), jnp.asarray(E_src, jnp.float32), stacked_taps=True)
+    np.testing.assert_allclose(np.asarray(stacked), expected, atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(valid_stacked), expected_valid)
     # numpy path gives the same
     warped_np, valid_np = g.warp_features(feats, depth, Ks, E_ref, Ks, E_src)
     np.testing.assert_allclose(warped_np, expected, atol=1e-5)
@@ -286,8 +292,23 @@ def test_jit_vmap_grad_and_no_retrace():
         planes, v = g.warp_feature_planes(f, d, Kb, Er, Kb, Es)
         return jnp.sum(jnp.where(v[..., None], jnp.stack(planes, axis=-1), 0.0) ** 2)
 
-    # The per-channel-plane warp has the same gradients (its gathers' transposes are scatters).
-    for a, b in zip(jax.grad(loss_planes, argnums=(0, 1))(feats, depth), (gf, gd)):
+    def loss_stacked(f, d):
+        w, v = g.warp_features(f, d, Kb, Er, Kb, Es, stacked_taps=True)
+        return jnp.sum(jnp.where(v[..., None], w, 0.0) ** 2)
+
+    # The per-channel-plane warp and the stacked taps have the same gradients (their gathers'
+    # transposes are scatters: one per channel, one for the four taps).
+    for other in (loss_planes, loss_stacked):
+        for a, b in zip(jax.grad(other, argnums=(0, 1))(feats, depth), (gf, gd)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-4)
+    # And with border padding (the propagation's reads), values and both gradients.
+    coords = jnp.asarray(rng.uniform(-2.0, W + 1.0, size=(B, D, H, W, 2)), jnp.float32)
+
+    def sampled(f, c, stacked_taps):
+        return jnp.sum(jnp.sin(g.bilinear_sample_batch(f, c, padding="border", stacked_taps=stacked_taps)[0]))
+
+    np.testing.assert_allclose(float(sampled(feats, coords, True)), float(sampled(feats, coords, False)), rtol=1e-5)
+    for a, b in zip(*(jax.grad(sampled, argnums=(0, 1))(feats, coords, s) for s in (True, False))):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-4)
     assert np.all(np.isfinite(gf)) and np.all(np.isfinite(gd))
     assert np.abs(gf).sum() > 0 and np.abs(gd).sum() > 0

@@ -32,7 +32,7 @@ import jax.numpy as jnp
 
 from ds_pmnet_jax import geometry, samplers
 from ds_pmnet_jax.modules.features import FeaturePyramid, features_per_view
-from ds_pmnet_jax.modules.matcher import LAYOUTS, ProbabilisticMatcher, matcher_by_row_tiles
+from ds_pmnet_jax.modules.matcher import LAYOUTS, WARP_TAPS, ProbabilisticMatcher, matcher_by_row_tiles
 from ds_pmnet_jax.modules.plane_indicator import PlaneIndicator, base_pattern, fixed_flow, upsample_flow
 
 NUM_LEVELS = 4
@@ -89,6 +89,9 @@ class DSPMNetConfig:
         feature channel from its own plane (``geometry.warp_feature_planes``), the same function.
         It is faster on the finest level, whose 8-channel map is larger than the CPU's caches,
         and slower on the coarse levels' small maps with 16 to 64 channels.
+      warp_taps: whether the matchers' channel-row warps gather the four bilinear taps as one
+        array: ``"auto"`` (stacked for training, separate for inference), ``"stacked"`` or
+        ``"separate"``; the same function, a speed setting (``modules.matcher.resolve_warp_taps``).
     """
 
     feature_channels: tuple = (64, 32, 16, 8)
@@ -120,6 +123,7 @@ class DSPMNetConfig:
     eval_tile_size: int = 8_000_000
     matcher_layout: str = "auto"
     warp_channel_planes: tuple = (False, False, False, True)
+    warp_taps: str = "auto"
 
     # Old field names still read from saved configs and overrides (ds_pmnet_jax.config).
     RENAMED: ClassVar[dict] = {"eps": "perturbation_range"}
@@ -139,6 +143,8 @@ class DSPMNetConfig:
                              f"{self.propagation_read!r}")
         if self.matcher_layout not in LAYOUTS:
             raise ValueError(f"DSPMNetConfig.matcher_layout must be one of {LAYOUTS}, got {self.matcher_layout!r}")
+        if self.warp_taps not in WARP_TAPS:
+            raise ValueError(f"DSPMNetConfig.warp_taps must be one of {WARP_TAPS}, got {self.warp_taps!r}")
         if len(self.regulariser_depth_blocks) != 3 or min(self.regulariser_depth_blocks) < 1:
             raise ValueError("DSPMNetConfig.regulariser_depth_blocks needs three values >= 1, got "
                              f"{self.regulariser_depth_blocks}")
@@ -248,7 +254,8 @@ class DSPMNet(nn.Module):
                                   regulariser_depth_blocks=cfg.regulariser_depth_blocks, sigma1=cfg.sigma1,
                                   visibility_radius=cfg.visibility_radius, squared=cfg.visibility_squared,
                                   min_z=cfg.min_z, layout=cfg.matcher_layout,
-                                  warp_channel_planes=bool(cfg.warp_channel_planes[level - 1]))
+                                  warp_channel_planes=bool(cfg.warp_channel_planes[level - 1]),
+                                  warp_taps=cfg.warp_taps)
             matcher_in = (feats[level - 1][:, 0], feats[level - 1][:, 1:], hyps, depth_range, K_l, E)
             volume = hyps.shape[1] * h * w
             tiles = -(-volume // cfg.eval_tile_size) if cfg.eval_tile_size > 0 else 1

@@ -24,6 +24,7 @@ from ds_pmnet_jax.layers import Conv3d, Conv3dBnReLU, PlaneConv2d, conv, pointwi
 from ds_pmnet_jax.modules.shared_scan import shared_variable_scan
 
 LAYOUTS = ("auto", "groups_first", "groups_last")
+WARP_TAPS = ("auto", "separate", "stacked")
 
 
 def resolve_layout(layout: str, train: bool) -> str:
@@ -40,6 +41,19 @@ def resolve_layout(layout: str, train: bool) -> str:
     if layout == "auto":
         return "groups_last" if train else "groups_first"
     return layout
+
+
+def resolve_warp_taps(warp_taps: str, train: bool) -> bool:
+    """Whether a matcher's channel-row warp gathers its bilinear taps stacked
+    (``geometry.bilinear_sample``'s ``stacked_taps``): ``"auto"`` stacks them for training only.
+
+    The same function either way. Stacked, the warp's gradient is one reduction and one scatter
+    where separate taps cost eight, each recomputing the incoming gradient, so a training step
+    runs faster; evaluated, separate taps fuse into their consumers and run much faster.
+    """
+    if warp_taps not in WARP_TAPS:
+        raise ValueError(f"matcher warp_taps must be one of {WARP_TAPS}, got {warp_taps!r}")
+    return warp_taps == "stacked" or (warp_taps == "auto" and train)
 
 
 class UncertaintyBranch(nn.Module):
@@ -83,7 +97,8 @@ class SourceViewStep(nn.Module):
     ``carry = (sum u S, sum u [B, H, W], sum u sigma2 [B, H, W])`` with ``u`` the visibility,
     ``sum u S`` in the cost ``layout`` (``[B, G, D, H, W]`` or ``[B, D, H, W, G]``); ``xs =
     (src_features [B, H, W, C], K_src [B, 3, 3], E_src [B, 4, 4])``. Returns the new carry and
-    ``(alpha [B, H, W, 2], sigma2 [B, H, W], visibility [B, H, W])``. ``visibility_radius`` is R2.
+    ``(alpha [B, H, W, 2], sigma2 [B, H, W], visibility [B, H, W])``. ``visibility_radius`` is R2;
+    ``stacked_taps`` is ``costs.view_correlation``'s.
     """
 
     groups: int
@@ -95,6 +110,7 @@ class SourceViewStep(nn.Module):
     train: bool = False
     layout: str = "groups_last"
     warp_channel_planes: bool = False
+    stacked_taps: bool = False
 
     @nn.compact
     def __call__(self, carry, xs, ref_features, depth, K_ref, E_ref):
@@ -109,7 +125,8 @@ class SourceViewStep(nn.Module):
         sum_cost, sum_vis, sum_sigma = carry
         (sum_cost, sum_vis), (vis, (alpha, sigma2)) = costs.add_weighted_view(
             (sum_cost, sum_vis), ref_features, src_features, depth, K_ref, E_ref, K_src, E_src, self.groups,
-            visibility, layout=self.layout, min_z=self.min_z, channel_planes=self.warp_channel_planes)
+            visibility, layout=self.layout, min_z=self.min_z, channel_planes=self.warp_channel_planes,
+            stacked_taps=self.stacked_taps)
         return (sum_cost, sum_vis, sum_sigma + vis * sigma2), (alpha, sigma2, vis)
 
 
@@ -148,6 +165,8 @@ class ProbabilisticMatcher(nn.Module):
     ``denominator_eps`` keeps the two visibility-weighted means finite where ``sum u_i`` is 0.
     ``warp_channel_planes``: with the groups first, the warp gathers each channel from its own
     plane (``costs.view_correlation``'s ``channel_planes``; the same function, a speed setting).
+    ``warp_taps``: whether the channel-row warp gathers its bilinear taps stacked
+    (:func:`resolve_warp_taps`; the same function, a speed setting).
     """
 
     groups: int
@@ -161,6 +180,7 @@ class ProbabilisticMatcher(nn.Module):
     denominator_eps: float = 1e-5
     layout: str = "auto"
     warp_channel_planes: bool = False
+    warp_taps: str = "auto"
 
     @nn.compact
     def __call__(self, ref_features, src_features, t, depth_range, K, E, train: bool = False):
@@ -175,7 +195,8 @@ class ProbabilisticMatcher(nn.Module):
         layout = resolve_layout(self.layout, train)
         fields = dict(groups=self.groups, uncertainty_channels=self.uncertainty_channels, sigma1=self.sigma1,
                       visibility_radius=self.visibility_radius, squared=self.squared, min_z=self.min_z,
-                      train=train, layout=layout, warp_channel_planes=self.warp_channel_planes)
+                      train=train, layout=layout, warp_channel_planes=self.warp_channel_planes,
+                      stacked_taps=resolve_warp_taps(self.warp_taps, train))
         dtype = ref_features.dtype
         groups_first = layout == "groups_first"
         volume = ((batch, self.groups, num_hyp, height, width) if groups_first
