@@ -61,6 +61,36 @@ def torch_padding(
     return [(pi, pi) for pi in p]
 
 
+@jax.custom_vjp
+def channel_product(x: jax.Array, kernel: jax.Array) -> jax.Array:
+    """``x [..., C_in] @ kernel [C_in, C_out]``: a 1x1 convolution over channels-last maps.
+
+    The same function as ``jnp.dot``, with its kernel gradient ``sum_p x[p]^T g[p]`` computed
+    from the narrower of ``x`` and the incoming gradient ``g`` transposed: XLA:CPU otherwise
+    writes ``g`` out transposed, fused with whatever produced it (the BatchNorm gradient of a
+    16-channel embedding), and that strided write costs more than the product itself.
+    """
+    return jnp.dot(x, kernel)
+
+
+def _channel_product_fwd(x, kernel):
+    return jnp.dot(x, kernel), (x, kernel)
+
+
+def _channel_product_bwd(residuals, g):
+    x, kernel = residuals
+    rows_x = x.reshape(-1, x.shape[-1])
+    rows_g = g.reshape(-1, g.shape[-1])
+    if rows_x.shape[1] <= rows_g.shape[1]:
+        grad_kernel = jnp.dot(rows_x.T, rows_g)
+    else:
+        grad_kernel = jnp.dot(rows_g.T, rows_x).T
+    return jnp.dot(g, kernel.T), grad_kernel.astype(kernel.dtype)
+
+
+channel_product.defvjp(_channel_product_fwd, _channel_product_bwd)
+
+
 class Conv3d(nn.Module):
     """``torch.nn.Conv3d`` on ``[B, D, H, W, C]`` with a ``kernel [kD, kH, kW, C_in, C_out]``.
 
@@ -99,7 +129,7 @@ class Conv3d(nn.Module):
             # A matrix product over the channels: XLA:CPU computes the kernel gradient of a 1x1
             # convolution as a convolution over the whole volume, a slow generic loop, while
             # both gradients of a product are products.
-            y = jnp.dot(x, kernel[0, 0, 0].astype(x.dtype))
+            y = channel_product(x, kernel[0, 0, 0].astype(x.dtype))
         elif foldable:
             y = _depth_folded_conv3d(x, kernel.astype(x.dtype), self.strides[1:], tuple(self.padding[1:]),
                                      self.kernel_dilation[1:], self.depth_block)

@@ -369,3 +369,22 @@ def test_conv3d_gradients_match_lax_conv3d(kernel, padding):
     want = jax.grad(native, argnums=(0, 1))(x, kernel_value)
     for g, w in zip(got, want):
         np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("cin,cout", [(4, 16), (16, 4)])
+def test_channel_product_has_the_gradients_of_the_matrix_product(cin, cout):
+    """The 1x1 product's custom kernel gradient (the narrower side transposed, input or incoming
+    gradient) and input gradient equal autodiff's of ``jnp.dot``, and its values are the dot's."""
+    rng = np.random.default_rng(cin)
+    x = jnp.asarray(rng.normal(size=(2, 3, 5, 7, cin)), jnp.float32)
+    k = jnp.asarray(rng.normal(size=(cin, cout)), jnp.float32)
+    cot = jnp.asarray(rng.normal(size=(2, 3, 5, 7, cout)), jnp.float32)
+    np.testing.assert_array_equal(np.asarray(layers.channel_product(x, k)), np.asarray(jnp.dot(x, k)))
+    got = jax.grad(lambda a, b: jnp.sum(layers.channel_product(a, b) * cot), argnums=(0, 1))(x, k)
+    want = jax.grad(lambda a, b: jnp.sum(jnp.dot(a, b) * cot), argnums=(0, 1))(x, k)
+    for a, b in zip(got, want):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-5)
+    # The reference from numpy: sum over the pixels of x^T cot.
+    rows = np.asarray(x, np.float64).reshape(-1, cin)
+    np.testing.assert_allclose(np.asarray(got[1]), rows.T @ np.asarray(cot, np.float64).reshape(-1, cout),
+                               rtol=1e-4, atol=1e-4)
