@@ -132,10 +132,9 @@ def test_stacked_warp_taps_compute_the_same_training_step_with_one_gather_per_vi
             out, updates = module.apply(variables, ref, src, t, *inputs[3:], True, mutable=["batch_stats"])
             return jnp.sum(out["t"] * cot) + jnp.sum(out["e_sigma2"]), (out, updates)
 
-        return jax.grad(loss, argnums=(0, 1, 2, 3), has_aux=True), module
+        return jax.grad(loss, argnums=(0, 1, 2, 3), has_aux=True)(variables, *inputs[:3])
 
-    (grads, (out, updates)), (want_grads, (want, want_updates)) = (
-        step(w)[0](variables, *inputs[:3]) for w in ("auto", "separate"))
+    (grads, (out, updates)), (want_grads, (want, want_updates)) = (step(w) for w in ("auto", "separate"))
     for key in want:
         np.testing.assert_allclose(out[key], want[key], rtol=1e-5, atol=1e-6, err_msg=key)
     for a, b in zip(jax.tree_util.tree_leaves((grads, updates)), jax.tree_util.tree_leaves((want_grads, want_updates))):
