@@ -91,6 +91,75 @@ def _channel_product_bwd(residuals, g):
 channel_product.defvjp(_channel_product_fwd, _channel_product_bwd)
 
 
+_NHWC = ("NHWC", "HWIO", "NHWC")
+
+
+def _conv2d_unit_stride(x: jax.Array, kernel: jax.Array, padding: tuple) -> jax.Array:
+    return jax.lax.conv_general_dilated(x, kernel, (1, 1), padding, dimension_numbers=_NHWC)
+
+
+_conv2d_gemm_kernel_grad = jax.custom_vjp(_conv2d_unit_stride, nondiff_argnums=(2,))
+
+
+def _conv2d_fwd(x, kernel, padding):
+    return _conv2d_unit_stride(x, kernel, padding), (x, kernel)
+
+
+def _shifted(a: jax.Array, dy: int, dx: int, height: int, width: int) -> jax.Array:
+    """``a [N, h, w, C]`` read at ``(y + dy, x + dx)`` on a ``height x width`` grid, zeros outside."""
+    h, w = a.shape[1:3]
+    return jax.lax.pad(a, jnp.zeros((), a.dtype), ((0, 0, 0), (-dy, height - h + dy, 0), (-dx, width - w + dx, 0),
+                                                    (0, 0, 0)))
+
+
+def _conv2d_bwd(padding, residuals, g):
+    x, kernel = residuals
+    kh, kw, cin, cout = kernel.shape
+    (top, _), (left, _) = padding
+    _, height, width, _ = x.shape
+    input_grad = jax.linear_transpose(lambda a: _conv2d_unit_stride(a, kernel, padding), x)
+    # out[p] = sum_{ky, kx} x[p + (ky - top, kx - left)] k[ky, kx] (zeros outside x), so the
+    # kernel gradient at (ky, kx) is sum_q x[q]^T g[q - (ky - top, kx - left)]: the incoming
+    # gradient shifted kh * kw times, side by side, and one product over the pixels.
+    shifted = jnp.concatenate([_shifted(g, top - ky, left - kx, height, width)
+                               for ky in range(kh) for kx in range(kw)], axis=-1)
+    grad = jnp.dot(x.reshape(-1, cin).T, shifted.reshape(-1, kh * kw * cout)).reshape(cin, kh, kw, cout)
+    return input_grad(g)[0], jnp.transpose(grad, (1, 2, 0, 3)).astype(kernel.dtype)
+
+
+_conv2d_gemm_kernel_grad.defvjp(_conv2d_fwd, _conv2d_bwd)
+
+
+def conv2d(x: jax.Array, kernel: jax.Array, window_strides=(1, 1), padding=((0, 0), (0, 0)), *, lhs_dilation=None,
+           rhs_dilation=None, dimension_numbers=_NHWC, feature_group_count: int = 1, precision=None) -> jax.Array:
+    """``lax.conv_general_dilated`` for 2D convolutions (``x [N, H, W, C_in]``, ``kernel [kH, kW,
+    C_in, C_out]``), with its calling convention (``nn.Conv``'s ``conv_general_dilated``).
+
+    The same function. With stride and dilation 1, explicit padding, and an output at most
+    ``2 C_in / (kH kW)`` channels wide, the kernel gradient is one matrix product of the input
+    with the incoming gradient shifted ``kH kW`` times, side by side. XLA:CPU computes that
+    gradient as a convolution whose window is the whole image, a generic loop far below the
+    forward's rate: the Plane Indicator's decoder (113-209 -> 32 channels) and its 241 -> 2
+    residual head, the regulariser's 24 -> 1 output layer, the uncertainty head. With a wider
+    output the shifted copies cost more than they save, so the regulariser's 12 -> 8 and
+    24 -> 8 layers keep XLA's gradient.
+    """
+    def unit(v):
+        return v is None or all(int(a) == 1 for a in v)
+
+    nhwc = jax.lax.conv_dimension_numbers(x.shape, kernel.shape, _NHWC)
+    if dimension_numbers is None or dimension_numbers == _NHWC:
+        dimension_numbers = nhwc
+    narrow_output = kernel.ndim == 4 and kernel.shape[0] * kernel.shape[1] * kernel.shape[3] <= 2 * kernel.shape[2]
+    if (x.ndim == 4 and dimension_numbers == nhwc and unit(window_strides) and unit(lhs_dilation)
+            and unit(rhs_dilation) and feature_group_count == 1 and precision is None
+            and not isinstance(padding, str) and narrow_output):
+        return _conv2d_gemm_kernel_grad(x, kernel, tuple((int(lo), int(hi)) for lo, hi in padding))
+    return jax.lax.conv_general_dilated(x, kernel, window_strides, padding, lhs_dilation=lhs_dilation,
+                                        rhs_dilation=rhs_dilation, dimension_numbers=dimension_numbers,
+                                        feature_group_count=feature_group_count, precision=precision)
+
+
 class Conv3d(nn.Module):
     """``torch.nn.Conv3d`` on ``[B, D, H, W, C]`` with a ``kernel [kD, kH, kW, C_in, C_out]``.
 
@@ -169,9 +238,8 @@ def _depth_folded_conv3d(x: jax.Array, kernel: jax.Array, strides_hw, padding_hw
     # Output plane o of a block reads input planes o .. o + kD - 1 of it.
     k2 = jnp.stack([jnp.pad(k, ((0, 0), (0, 0), (o, b - 1 - o), (0, 0), (0, 0))) for o in range(b)], axis=4)
     k2 = k2.reshape(kh, kw, span * cin, b * cout)
-    y = jax.lax.conv_general_dilated(stacked.reshape((batch * (depth // b), h, w, span * cin)), k2, strides_hw,
-                                     list(padding_hw), rhs_dilation=dilation_hw,
-                                     dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    y = conv2d(stacked.reshape((batch * (depth // b), h, w, span * cin)), k2, strides_hw, list(padding_hw),
+               rhs_dilation=dilation_hw)
     y = y.reshape((batch, depth // b) + y.shape[1:3] + (b, cout))
     return jnp.moveaxis(y, 4, 2).reshape((batch, depth) + y.shape[2:4] + (cout,))
 
@@ -214,7 +282,7 @@ def conv(
         return Conv3d(features, depth_block=depth_block, **kwargs)
     if depth_block != 1:
         raise ValueError(f"depth_block applies to 3D convolutions only, got {depth_block} with ndim={ndim}")
-    return nn.Conv(features, **kwargs)
+    return nn.Conv(features, conv_general_dilated=conv2d, **kwargs)
 
 
 class PointwiseWeights(nn.Module):

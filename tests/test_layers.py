@@ -388,3 +388,79 @@ def test_channel_product_has_the_gradients_of_the_matrix_product(cin, cout):
     rows = np.asarray(x, np.float64).reshape(-1, cin)
     np.testing.assert_allclose(np.asarray(got[1]), rows.T @ np.asarray(cot, np.float64).reshape(-1, cout),
                                rtol=1e-4, atol=1e-4)
+
+
+def _conv_primitives(fn, *args) -> dict:
+    """How many convolutions and matrix products the jaxpr of ``fn(*args)`` holds, at any depth."""
+    counts = {"conv_general_dilated": 0, "dot_general": 0}
+
+    def walk(jaxpr):
+        for eqn in jaxpr.eqns:
+            if eqn.primitive.name in counts:
+                counts[eqn.primitive.name] += 1
+            for param in eqn.params.values():
+                for sub in (param if isinstance(param, (tuple, list)) else (param,)):
+                    inner = getattr(sub, "jaxpr", sub)
+                    if hasattr(inner, "eqns"):
+                        walk(inner)
+
+    walk(jax.make_jaxpr(fn)(*args).jaxpr)
+    return counts
+
+
+@pytest.mark.parametrize("shape, padding", [
+    ((2, 9, 11, 20, 3, 3, 3), ((1, 1), (1, 1))),   # the 3x3 "same" case: 27 <= 2 * 20 columns
+    ((1, 7, 8, 16, 2, 3, 5), ((0, 2), (2, 1))),    # asymmetric padding, a 3x5 kernel
+])
+def test_conv2d_kernel_gradient_as_one_product_is_the_convolutions(shape, padding):
+    """``layers.conv2d`` with a narrow output: its values are ``lax.conv_general_dilated``'s, and
+    its custom kernel gradient (one product of the input with the incoming gradient shifted kH kW
+    times) and its input gradient equal autodiff's of the convolution and a float64 loop."""
+    n, h, w, cin, cout, kh, kw = shape
+    rng = np.random.default_rng(cin)
+    x = jnp.asarray(rng.normal(size=(n, h, w, cin)), jnp.float32)
+    k = jnp.asarray(rng.normal(size=(kh, kw, cin, cout)), jnp.float32)
+
+    def lax_conv(a, b):
+        return jax.lax.conv_general_dilated(a, b, (1, 1), padding, dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+    out = layers.conv2d(x, k, (1, 1), padding)
+    np.testing.assert_array_equal(np.asarray(out), np.asarray(lax_conv(x, k)))
+    cot = jnp.asarray(rng.normal(size=out.shape), jnp.float32)
+    got = jax.grad(lambda a, b: jnp.sum(layers.conv2d(a, b, (1, 1), padding) * cot), argnums=(0, 1))(x, k)
+    want = jax.grad(lambda a, b: jnp.sum(lax_conv(a, b) * cot), argnums=(0, 1))(x, k)
+    for a, b in zip(got, want):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-4)
+    # The kernel gradient by loops in float64: dk[ky, kx] = sum_p x[p + (ky, kx) - (top, left)]^T cot[p].
+    (top, bottom), (left, right) = padding
+    xp = np.pad(np.asarray(x, np.float64), ((0, 0), (top, bottom), (left, right), (0, 0)))
+    c64 = np.asarray(cot, np.float64)
+    ho, wo = c64.shape[1:3]
+    ref = np.stack([np.stack([np.einsum("nhwi,nhwo->io", xp[:, ky:ky + ho, kx:kx + wo], c64) for kx in range(kw)])
+                    for ky in range(kh)])
+    np.testing.assert_allclose(np.asarray(got[1]), ref, rtol=1e-4, atol=1e-3)
+    # The gradient takes the product: the forward and input-gradient convolutions, no third.
+    counts = _conv_primitives(jax.grad(lambda b: jnp.sum(layers.conv2d(x, b, (1, 1), padding) * cot)), k)
+    assert counts == {"conv_general_dilated": 2, "dot_general": 1}
+
+
+def test_conv2d_keeps_the_convolutions_gradient_for_wide_outputs_and_strides():
+    """A wider output (9 * 8 > 2 * 12 columns), a stride or a dilation keep XLA's own kernel
+    gradient, and ``layers.conv`` (``nn.Conv``) and the depth-folded Conv3d go through conv2d."""
+    x = jnp.ones((1, 8, 8, 12), jnp.float32)
+    wide = jnp.ones((3, 3, 12, 8), jnp.float32)
+    assert _conv_primitives(jax.grad(lambda b: jnp.sum(layers.conv2d(x, b, (1, 1), ((1, 1), (1, 1))))), wide) == {
+        "conv_general_dilated": 2, "dot_general": 0}
+    narrow = jnp.ones((3, 3, 12, 2), jnp.float32)
+    strided = jax.grad(lambda b: jnp.sum(layers.conv2d(x, b, (2, 2), ((1, 1), (1, 1)))))
+    assert _conv_primitives(strided, narrow)["dot_general"] == 0
+    dilated = jax.grad(lambda b: jnp.sum(layers.conv2d(x, b, (1, 1), ((2, 2), (2, 2)), rhs_dilation=(2, 2))))
+    assert _conv_primitives(dilated, narrow)["dot_general"] == 0
+    module = layers.conv(2, 3)
+    variables = module.init(jax.random.key(0), x)
+    counts = _conv_primitives(jax.grad(lambda v: jnp.sum(module.apply(v, x))), variables)
+    assert counts == {"conv_general_dilated": 2, "dot_general": 1}
+    vol = jnp.ones((1, 4, 6, 6, 8), jnp.float32)
+    head = layers.conv(1, 3, ndim=3)  # the regulariser's output layer: 3 * 8 -> 1 after the fold
+    vvars = head.init(jax.random.key(0), vol)
+    assert _conv_primitives(jax.grad(lambda v: jnp.sum(head.apply(v, vol))), vvars)["dot_general"] == 1
