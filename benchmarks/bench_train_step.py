@@ -34,6 +34,7 @@ import argparse
 import json
 import os
 import pathlib
+import re
 import resource
 import shutil
 import subprocess
@@ -220,6 +221,12 @@ def run_child(tree: str, config: str, overrides: list[str], ns) -> dict:
     return result
 
 
+
+def split_overrides(variant: str) -> list[str]:
+    """``--variant``'s comma-separated ``key=value`` items, where a comma inside a value (a tuple
+    such as ``model.regulariser_train_depth_blocks=(4,2,4)``) does not start a new item."""
+    return [item for item in re.split(r",(?=\s*(?:env:)?[A-Za-z_][\w.]*=)", variant) if item]
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", default="configs/synthetic_cpu.py")
@@ -265,7 +272,7 @@ def main(argv=None) -> int:
         runs.append((f"baseline ({ns.baseline_tree})", ns.baseline_tree, list(ns.override)))
     runs.append(("this tree", str(ROOT), list(ns.override)))
     for v in ns.variant:
-        runs.append((f"this tree, {v}", str(ROOT), list(ns.override) + v.split(",")))
+        runs.append((f"this tree, {v}", str(ROOT), list(ns.override) + split_overrides(v)))
     print(f"training step, {ns.config} {' '.join(ns.override)}; CPU: {runtime.cpu_description()}")
     # Rounds alternate the runs (A B A B ...): this VM's speed drifts by tens of percent over
     # minutes, so a ratio is taken between medians of runs made side by side.
