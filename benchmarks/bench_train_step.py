@@ -221,11 +221,11 @@ def run_child(tree: str, config: str, overrides: list[str], ns) -> dict:
     return result
 
 
-
 def split_overrides(variant: str) -> list[str]:
     """``--variant``'s comma-separated ``key=value`` items, where a comma inside a value (a tuple
     such as ``model.regulariser_train_depth_blocks=(4,2,4)``) does not start a new item."""
     return [item for item in re.split(r",(?=\s*(?:env:)?[A-Za-z_][\w.]*=)", variant) if item]
+
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)

@@ -139,7 +139,7 @@ def conv2d(x: jax.Array, kernel: jax.Array, window_strides=(1, 1), padding=((0, 
     ``2 C_in / (kH kW)`` channels wide, the kernel gradient is one matrix product of the input
     with the incoming gradient shifted ``kH kW`` times, side by side. XLA:CPU computes that
     gradient as a convolution whose window is the whole image, a generic loop far below the
-    forward's rate: the Plane Indicator's decoder (113-209 -> 32 channels) and its 241 -> 2
+    forward's rate: the Plane Indicator's decoder (145-209 -> 32 channels) and its 241 -> 2
     residual head, the regulariser's 24 -> 1 output layer, the uncertainty head. With a wider
     output the shifted copies cost more than they save, so the regulariser's 12 -> 8 and
     24 -> 8 layers keep XLA's gradient.
