@@ -6,6 +6,7 @@ against a baseline measured in the same run, and where the step's time goes.
     python benchmarks/bench_train_step.py --baseline-tree /tmp/base        # + an older checkout
     python benchmarks/bench_train_step.py --variant model.matcher_layout=groups_first
     python benchmarks/bench_train_step.py --profile 25                     # the 25 costliest ops
+    python benchmarks/bench_train_step.py --profile 25 --one-core          # ranked by CPU work
 
 Every measurement runs in its own process, one after the other, on one fixed batch of the
 config's synthetic scenes (``data.synthetic``: the step's cost does not depend on the pixels).
@@ -25,7 +26,10 @@ minor page faults of a step (median), most of them XLA's temporaries faulted in 
 ``--profile N`` traces a few steps with ``jax.profiler`` and prints the N XLA operations that
 took the most time, each with the source line and the Flax module path it came from, then the
 time of every operation totalled by pass (forward or backward) and module (``--profile-depth``
-levels of the path: ``matcher4/views``, say).
+levels of the path: ``matcher4/views``, say). On several cores XLA:CPU runs independent
+operations side by side, so those times overlap: ``--one-core`` runs every measurement on one
+core with one XLA thread, where each operation's time is its own CPU work (the step time is then
+the one-core step's, not the one to compare with other runs).
 """
 
 from __future__ import annotations
@@ -201,9 +205,19 @@ def run_child(tree: str, config: str, overrides: list[str], ns) -> dict:
     env_overrides = dict(o[len("env:"):].split("=", 1) for o in overrides if o.startswith("env:"))
     cmd += [f"--override={o}" for o in overrides if not o.startswith("env:")]
     env = child_environment(tree, os.environ, env_overrides)
+    preexec = None
+    if ns.one_core:
+        # One thread on one core: each operation's time in a profile is then its own CPU work.
+        # With both cores XLA:CPU runs independent operations side by side, and an operation's
+        # time includes its waits while it hides work done beside it.
+        env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
+        core = min(os.sched_getaffinity(0))
+
+        def preexec():
+            os.sched_setaffinity(0, {core})
     for attempt in range(ns.attempts):
         busy0, usage0 = _busy_jiffies(), os.times()
-        proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+        proc = subprocess.run(cmd, capture_output=True, text=True, env=env, preexec_fn=preexec)
         busy1, usage1 = _busy_jiffies(), os.times()
         if proc.returncode:
             raise RuntimeError(f"{tree} {overrides}: the child failed\n{proc.stderr[-3000:]}")
@@ -243,6 +257,9 @@ def main(argv=None) -> int:
                    help="with --profile, also total the time by pass and by this many module path levels")
     p.add_argument("--profile-dir", default="/tmp/ds_pmnet_step_trace")
     p.add_argument("--cache", action="store_true", help="use the persistent compilation cache")
+    p.add_argument("--one-core", action="store_true",
+                   help="run every measurement on one core with one XLA thread (for --profile: each "
+                   "operation's time is then its CPU work)")
     p.add_argument("--attempts", type=int, default=3)
     p.add_argument("--min-cpu-share", type=float, default=0.9)
     p.add_argument("--json", default="")
