@@ -147,13 +147,13 @@ def conv2d(x: jax.Array, kernel: jax.Array, window_strides=(1, 1), padding=((0, 
     def unit(v):
         return v is None or all(int(a) == 1 for a in v)
 
-    nhwc = jax.lax.conv_dimension_numbers(x.shape, kernel.shape, _NHWC)
+    nhwc = jax.lax.conv_dimension_numbers(x.shape, kernel.shape, _NHWC)  # raises unless both are 4D
     if dimension_numbers is None or dimension_numbers == _NHWC:
         dimension_numbers = nhwc
-    narrow_output = kernel.ndim == 4 and kernel.shape[0] * kernel.shape[1] * kernel.shape[3] <= 2 * kernel.shape[2]
-    if (x.ndim == 4 and dimension_numbers == nhwc and unit(window_strides) and unit(lhs_dilation)
-            and unit(rhs_dilation) and feature_group_count == 1 and precision is None
-            and not isinstance(padding, str) and narrow_output):
+    kh, kw, cin, cout = kernel.shape
+    if (dimension_numbers == nhwc and unit(window_strides) and unit(lhs_dilation) and unit(rhs_dilation)
+            and feature_group_count == 1 and precision is None and not isinstance(padding, str)
+            and kh * kw * cout <= 2 * cin):
         return _conv2d_gemm_kernel_grad(x, kernel, tuple((int(lo), int(hi)) for lo, hi in padding))
     return jax.lax.conv_general_dilated(x, kernel, window_strides, padding, lhs_dilation=lhs_dilation,
                                         rhs_dilation=rhs_dilation, dimension_numbers=dimension_numbers,
