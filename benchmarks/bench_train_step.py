@@ -67,19 +67,26 @@ def _batch(cfg):
     return {k: np.stack([s[k] for s in samples]) for k in training.BATCH_KEYS}
 
 
+INSERTED = "(no metadata: inserted or rewritten by XLA)"
+
+
 def _profile_table(trace_dir: str, hlo_text: str, top: int | None = None) -> list[dict]:
     """The ``top`` XLA operations (all of them when None) by total time in the trace, with their
-    HLO metadata."""
+    HLO metadata. Operations XLA inserted or rewrote itself carry none (the layout copies
+    ``transpose_copy_fusion.*``, some convolutions of a kernel gradient); they are listed with
+    ``INSERTED`` as their path, and :func:`_profile_groups` totals them as the pass
+    ``inserted``."""
     import re
 
     import jax
 
     meta = {}
     for line in hlo_text.splitlines():
-        m = re.match(r"\s*(?:ROOT )?%?([\w.\-]+) = .*metadata=\{([^}]*)\}", line)
+        m = re.match(r"\s*(?:ROOT )?%?([\w.\-]+) = (.*)", line)
         if m:
-            fields = dict(re.findall(r'(\w+)="?([^" ]*(?: [^=" ]+)*)"?', m.group(2)))
-            meta[m.group(1)] = fields
+            found = re.search(r"metadata=\{([^}]*)\}", m.group(2))
+            fields = dict(re.findall(r'(\w+)="?([^" ]*(?: [^=" ]+)*)"?', found.group(1))) if found else {}
+            meta[m.group(1)] = fields or {"op_name": INSERTED}
     files = list(pathlib.Path(trace_dir).rglob("*.xplane.pb"))
     data = jax.profiler.ProfileData.from_file(str(files[0]))
     totals: dict[str, list] = {}
@@ -89,7 +96,7 @@ def _profile_table(trace_dir: str, hlo_text: str, top: int | None = None) -> lis
                 entry = totals.setdefault(event.name, [0.0, 0])
                 entry[0] += event.duration_ns
                 entry[1] += 1
-    rows = []  # only XLA operations: host-side events (jit dispatch and the like) have no HLO metadata
+    rows = []  # only XLA operations: host-side events (jit dispatch and the like) are no HLO instructions
     for name, (ns, count) in totals.items():
         m = meta.get(name)
         if m:
@@ -110,12 +117,12 @@ def _profile_groups(rows: list[dict], depth: int) -> list[dict]:
     totals: dict[tuple[str, str], float] = {}
     for r in rows:
         name = r["op_name"]
-        stage = "backward" if "transpose(" in name else "forward"
+        stage = "inserted" if name == INSERTED else "backward" if "transpose(" in name else "forward"
         # Jitted functions (the step, jnp's helpers such as jit(_take)) are no modules, nor is the
         # last component (the primitive); the other wrappers (jvp, transpose, vmap) enclose modules.
         path = re.sub(r"\w+\(|\)", "", re.sub(r"jit\([^()]*\)", "", name))
         parts = [p for p in path.split("/")[:-1] if p and p != "closed_call" and not p[:1].isupper()]
-        key = (stage, "/".join(parts[:depth]) or "(top level)")
+        key = (stage, "(no metadata)" if name == INSERTED else "/".join(parts[:depth]) or "(top level)")
         totals[key] = totals.get(key, 0.0) + r["ms"]
     return [{"pass": k[0], "module": k[1], "ms": v} for k, v in sorted(totals.items(), key=lambda kv: -kv[1])]
 
