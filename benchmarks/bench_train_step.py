@@ -76,8 +76,6 @@ def _profile_table(trace_dir: str, hlo_text: str, top: int | None = None) -> lis
     ``transpose_copy_fusion.*``, some convolutions of a kernel gradient); they are listed with
     ``INSERTED`` as their path, and :func:`_profile_groups` totals them as the pass
     ``inserted``."""
-    import re
-
     import jax
 
     meta = {}
@@ -108,12 +106,11 @@ def _profile_table(trace_dir: str, hlo_text: str, top: int | None = None) -> lis
 
 def _profile_groups(rows: list[dict], depth: int) -> list[dict]:
     """Total time of the profiled operations by pass and by module: ``backward`` where the op
-    came from JAX's transpose of the forward (its name holds ``transpose(``), and the first
+    came from JAX's transpose of the forward (its name holds ``transpose(``), ``inserted`` where
+    it has no metadata (``INSERTED``, one group ``(no metadata)``), and the first
     ``depth`` components of its Flax module path (without the primitive, jitted functions, the
     jvp, transpose and vmap wrappers, the model's own name and Flax's ``closed_call``), largest
     first."""
-    import re
-
     totals: dict[tuple[str, str], float] = {}
     for r in rows:
         name = r["op_name"]
