@@ -318,14 +318,19 @@ def main(argv=None) -> int:
                             discarded=sum(r["discarded"] for r in rs), noisy=any(r.get("noisy") for r in rs)))
     base = results[0]
     print(f"| run | state init (s) | compile (s) | step (s, median of {ns.runs}; of the rounds' medians) "
-          "| speed-up | page faults per step | first loss | first grad norm | discarded |")
+          f"| speed-up{' (within the rounds)' if ns.rounds > 1 else ''} | page faults per step | first loss "
+          "| first grad norm | discarded |")
     print("|---|---|---|---|---|---|---|---|---|")
     for r in results:
         noisy = " (noisy)" if r.get("noisy") else ""
         spread = f" ({min(r['round_steps']):.3f}-{max(r['round_steps']):.3f})" if ns.rounds > 1 else ""
+        # With rounds, also the range of the speed-ups within each round (the baseline's step of
+        # that round over this run's), which this VM's drift between rounds does not move.
+        within = [b / x for b, x in zip(base["round_steps"], r["round_steps"])]
+        rounds_range = f" ({min(within):.2f}-{max(within):.2f})" if ns.rounds > 1 and r is not base else ""
         print(f"| {r['label']} | {r['init_s']:.1f} | {r['compile_s']:.1f} | {r['step_s']:.3f}{spread}{noisy} | "
-              f"{base['step_s'] / r['step_s']:.2f}x | {r['faults']:,.0f} | {r['loss']:.6g} | {r['grad_norm']:.6g} | "
-              f"{r['discarded']} |")
+              f"{base['step_s'] / r['step_s']:.2f}x{rounds_range} | {r['faults']:,.0f} | {r['loss']:.6g} | "
+              f"{r['grad_norm']:.6g} | {r['discarded']} |")
     for r in results:
         if "profile" in r:
             total = sum(x["ms"] for x in r["profile"])

@@ -44,7 +44,10 @@ measurement during which other processes used the CPU (the process's CPU time be
 ``--min-cpu-share`` of the machine's busy time, as ``bench_train_step.py`` checks) is repeated
 up to ``--attempts`` times; the discarded runs are counted. GFLOP is the model's arithmetic as
 XLA counts it (:func:`model_gflop`), and GFLOP/s that over the median forward: the official's
-count is the port's, the same network.
+count is the port's, the same network. ``--rounds N`` measures every model N times, the models
+alternating, and prints the medians over the rounds with their ranges; each ratio is then the
+median of the ratios within a round, so a drift of this VM's speed between rounds (often larger
+than the differences sought) cancels out of it.
 """
 
 from __future__ import annotations
@@ -320,13 +323,46 @@ def child_environment(model: str, environ: dict) -> dict:
     return huge_pages.setting(environ, model.endswith("_huge_pages"))
 
 
+ROUND_KEYS = ("median_s", "first_call_s", "peak_rss_MiB")
+
+
+def combine_rounds(results: list[dict]) -> list[dict]:
+    """One row per size and model from the rounds of :func:`main`: each of :data:`ROUND_KEYS` the
+    median over the rounds, with ``<key>_range`` (the lowest and highest round), and
+    ``<key>_ratio`` the median over the rounds of the ratio to the official model's figure in
+    the same round (None for the official rows, or without an official row), with
+    ``<key>_ratio_range``. Ratios within a round compare processes run minutes apart, so this
+    VM's drift from one hour to the next cancels out of them; the discarded runs add up."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in results:
+        groups.setdefault((r["size"], r["model"]), []).append(r)
+    official = {(r["size"], r.get("round", 0)): r for r in results if r["model"] == "official"}
+    rows = []
+    for (size, model), runs in groups.items():
+        row = dict(runs[0], discarded=sum(r["discarded"] for r in runs), noisy=any(r["noisy"] for r in runs),
+                   rounds=len(runs))
+        for key in ROUND_KEYS:
+            values = [r[key] for r in runs]
+            row[key], row[f"{key}_range"] = statistics.median(values), (min(values), max(values))
+            ratios = [r[key] / official[size, r.get("round", 0)][key] for r in runs
+                      if model != "official" and (size, r.get("round", 0)) in official]
+            row[f"{key}_ratio"] = statistics.median(ratios) if ratios else None
+            row[f"{key}_ratio_range"] = (min(ratios), max(ratios)) if ratios else None
+        row["cpu_share"] = min(r["cpu_share"] for r in runs)
+        rows.append(row)
+    return rows
+
+
 def table(results: list[dict], ns, cpu: str) -> str:
-    official = {r["size"]: r for r in results if r["model"] == "official"}
+    """The printed table of :func:`combine_rounds`' rows."""
 
     def cell(r, key, fmt):
-        ref = official.get(r["size"], {}).get(key)
-        ratio = f"{r[key] / ref:.2f}" if ref and r["model"] != "official" else ""  # ratios to the official as run
-        return f"{r[key]:{fmt}} | {ratio}"
+        spread = f" ({r[key + '_range'][0]:{fmt}}-{r[key + '_range'][1]:{fmt}})" if r["rounds"] > 1 else ""
+        ratio = r[f"{key}_ratio"]  # ratios to the official as run
+        text = f"{ratio:.2f}" if ratio is not None else ""
+        if ratio is not None and r["rounds"] > 1:
+            text += f" ({r[key + '_ratio_range'][0]:.2f}-{r[key + '_ratio_range'][1]:.2f})"
+        return f"{r[key]:{fmt}}{spread} | {text}"
 
     def flops(r):  # the official's arithmetic is our port's: the same network
         gflop = ports.get(r["size"]) if r["model"].startswith("official") else r.get("gflop")
@@ -337,7 +373,9 @@ def table(results: list[dict], ns, cpu: str) -> str:
     lines = [f"DTU scan24, view 0 (sources 1, 10, 9, 12), batch 1; CPU: {cpu}",
              f"{ns.threads or 'default'} threads; {versions.get('official', '')} ({ns.official}, c6d2dce, "
              f"model_000007.ckpt, eval.sh DTU settings), ours {versions.get('ds_pmnet', versions.get('patchmatchnet'))}"
-             f"; forward: median of {ns.runs} after one warm-up",
+             f"; forward: median of {ns.runs} after one warm-up"
+             + (f"; {ns.rounds} rounds, the models alternating: medians over the rounds (lowest-highest), ratios "
+                "within each round" if ns.rounds > 1 else ""),
              "",
              "| input | model | forward median (s) | ours / official | first call (s) | ours / official "
              "| peak RSS (MiB) | ours / official | GFLOP | GFLOP/s | CPU share | discarded |",
@@ -350,7 +388,9 @@ def table(results: list[dict], ns, cpu: str) -> str:
     phased = [r for r in results if "trace_s" in r]
     if phased:
         lines += ["", "Our first calls by phase (s): weights loaded, Python tracing, lowering to StableHLO, the XLA "
-                  "compile, and the first forward (after the release of the compiler's freed memory).", "",
+                  "compile, and the first forward (after the release of the compiler's freed memory)"
+                  + ("; the first round's, so the first call here may differ from the median above." if ns.rounds > 1
+                     else "."), "",
                   "| input | model | weights | trace | lower | XLA compile | first forward | first call |",
                   "|---|---|---|---|---|---|---|---|"]
         lines += [f"| {r['size']} | {LABELS[r['model']]} | {r['init_s']:.2f} | {r['trace_s']:.2f} | "
@@ -360,7 +400,8 @@ def table(results: list[dict], ns, cpu: str) -> str:
     lines += ["", "first call: model construction and weight loading, compile (ours: trace + XLA compile, no "
               "persistent cache; torch has none) and the first forward. peak RSS: the process's ru_maxrss. "
               "GFLOP: XLA's count of the model's arithmetic (bench_vs_official.model_gflop; the official's is "
-              "the port's, the same network). CPU share: the process's CPU time over the machine's busy time.",
+              "the port's, the same network). CPU share: the process's CPU time over the machine's busy time"
+              + (" (the lowest of the rounds)." if ns.rounds > 1 else "."),
               f"{discarded} noisy run(s) discarded (min CPU share {ns.min_cpu_share:g}, {ns.attempts} attempts)."]
     return "\n".join(lines)
 
@@ -378,6 +419,9 @@ def main(argv=None) -> int:
                    "official model's process (default: this one)")
     p.add_argument("--models", default=",".join(MODELS[:3]), help="which of " + ", ".join(MODELS))
     p.add_argument("--threads", type=int, default=2, help="torch threads and CPUs per process (0: the defaults)")
+    p.add_argument("--rounds", type=int, default=1, help="measure every model this many times, the models "
+                   "alternating (the table gives the medians over the rounds with their ranges, and the ratios "
+                   "within each round)")
     p.add_argument("--attempts", type=int, default=3, help="tries per measurement when runs are noisy")
     p.add_argument("--min-cpu-share", type=float, default=0.9, help="repeat a run whose process had less than "
                    "this share of the machine's busy CPU time (0 accepts every run)")
@@ -409,20 +453,22 @@ def main(argv=None) -> int:
             width, height = (int(x) for x in size.split("x"))
             inputs = pathlib.Path(tmp) / f"inputs_{size}.npz"
             write_inputs(width, height, inputs)
-            for model in models:
-                print(f"{size}: {LABELS[model]}...", file=sys.stderr, flush=True)
-                official = model.startswith("official")
-                python = ns.official_python if official else sys.executable
-                cmd = [python, __file__, "--child", model, "--inputs", str(inputs), "--runs", str(ns.runs),
-                       "--threads", str(ns.threads)]
-                cmd += ["--official", ns.official, "--official-ckpt", ns.official_ckpt] if official else []
-                r = measure(cmd, ns, child_environment(model, env))
-                r.update(model=model, size=size)
-                results.append(r)
-    text = table(results, ns, cpu)
+            for rnd in range(ns.rounds):
+                for model in models:
+                    print(f"{size}: {LABELS[model]}, round {rnd + 1} of {ns.rounds}...", file=sys.stderr, flush=True)
+                    official = model.startswith("official")
+                    python = ns.official_python if official else sys.executable
+                    cmd = [python, __file__, "--child", model, "--inputs", str(inputs), "--runs", str(ns.runs),
+                           "--threads", str(ns.threads)]
+                    cmd += ["--official", ns.official, "--official-ckpt", ns.official_ckpt] if official else []
+                    r = measure(cmd, ns, child_environment(model, env))
+                    r.update(model=model, size=size, round=rnd)
+                    results.append(r)
+    text = table(combine_rounds(results), ns, cpu)
     print(text)
     if ns.json:
-        pathlib.Path(ns.json).write_text(json.dumps({"cpu": cpu, "table": text, "results": results}, indent=1) + "\n")
+        pathlib.Path(ns.json).write_text(json.dumps({"cpu": cpu, "table": text, "results": results,
+                                                      "rows": combine_rounds(results)}, indent=1) + "\n")
     return 0
 
 

@@ -3,6 +3,7 @@ settings; ds_pmnet_jax.huge_pages: the restart with transparent huge pages."""
 
 import json
 import os
+import pathlib
 import subprocess
 import sys
 
@@ -228,3 +229,25 @@ def test_a_restart_with_huge_pages_faults_a_large_block_in_by_2_mib():
     assert restarted["tunables"] == huge_pages.TUNABLE and restarted["argv"] == ["restart", "kept"], restarted
     assert max(restarted["faults"]) < 0.01 * pages, restarted
     assert off["tunables"] is None and min(off["faults"]) > 0.9 * pages, off
+
+
+def test_train_py_restarts_once_with_huge_pages(tmp_path):
+    """``train.py`` re-executes itself once with the tunable, and not with
+    ``DS_PMNET_HUGE_PAGES=0``: a ``sitecustomize`` on the path records ``$GLIBC_TUNABLES`` at
+    every interpreter start (``--help`` then exits)."""
+    entry = ["train.py"]
+    (tmp_path / "sitecustomize.py").write_text(
+        "import os\nwith open(os.environ['STARTS_LOG'], 'a') as f:\n"
+        "    f.write(repr(os.environ.get('GLIBC_TUNABLES')) + '\\n')\n")
+    log = tmp_path / "starts.txt"
+    root = pathlib.Path(__file__).resolve().parents[1]
+    env = huge_pages.without(dict(os.environ, DS_PMNET_HUGE_PAGES="1", STARTS_LOG=str(log),
+                                  PYTHONPATH=os.pathsep.join([str(tmp_path), str(root)])))
+    out = subprocess.run([sys.executable, *entry, "--help"], env=env, cwd=root, capture_output=True, text=True)
+    assert out.returncode == 0 and "usage" in out.stdout, out.stderr[-2000:]
+    starts = log.read_text().splitlines()
+    expected = ["None"] if huge_pages.environment(env) is None else ["None", repr(huge_pages.TUNABLE)]
+    assert starts == expected, starts
+    subprocess.run([sys.executable, *entry, "--help"], env=dict(env, DS_PMNET_HUGE_PAGES="0"), cwd=root,
+                   capture_output=True, check=True)
+    assert log.read_text().splitlines()[len(starts):] == ["None"]  # turned off: no restart
