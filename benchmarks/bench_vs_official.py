@@ -327,8 +327,9 @@ ROUND_KEYS = ("median_s", "first_call_s", "peak_rss_MiB")
 
 
 def combine_rounds(results: list[dict]) -> list[dict]:
-    """One row per size and model from the rounds of :func:`main`: each of :data:`ROUND_KEYS` the
-    median over the rounds, with ``<key>_range`` (the lowest and highest round), and
+    """One row per size and model from the rounds of :func:`main` (``first_round`` holds the
+    first round's figures): each of :data:`ROUND_KEYS` the median over the rounds, with
+    ``<key>_range`` (the lowest and highest round), and
     ``<key>_ratio`` the median over the rounds of the ratio to the official model's figure in
     the same round (None for the official rows, or without an official row), with
     ``<key>_ratio_range``. Ratios within a round compare processes run minutes apart, so this
@@ -340,7 +341,7 @@ def combine_rounds(results: list[dict]) -> list[dict]:
     rows = []
     for (size, model), runs in groups.items():
         row = dict(runs[0], discarded=sum(r["discarded"] for r in runs), noisy=any(r["noisy"] for r in runs),
-                   rounds=len(runs))
+                   rounds=len(runs), first_round=runs[0])
         for key in ROUND_KEYS:
             values = [r[key] for r in runs]
             row[key], row[f"{key}_range"] = statistics.median(values), (min(values), max(values))
@@ -393,9 +394,10 @@ def table(results: list[dict], ns, cpu: str) -> str:
                      else "."), "",
                   "| input | model | weights | trace | lower | XLA compile | first forward | first call |",
                   "|---|---|---|---|---|---|---|---|"]
+        firsts = [r.get("first_round", r) for r in phased]  # one round's phases, which add up to its first call
         lines += [f"| {r['size']} | {LABELS[r['model']]} | {r['init_s']:.2f} | {r['trace_s']:.2f} | "
                   f"{r['lower_s']:.2f} | {r['xla_compile_s']:.2f} | {r['first_forward_s']:.2f} | "
-                  f"{r['first_call_s']:.2f} |" for r in phased]
+                  f"{r['first_call_s']:.2f} |" for r in firsts]
     discarded = sum(r["discarded"] for r in results)
     lines += ["", "first call: model construction and weight loading, compile (ours: trace + XLA compile, no "
               "persistent cache; torch has none) and the first forward. peak RSS: the process's ru_maxrss. "
