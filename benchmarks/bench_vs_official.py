@@ -337,7 +337,7 @@ def combine_rounds(results: list[dict]) -> list[dict]:
     groups: dict[tuple, list[dict]] = {}
     for r in results:
         groups.setdefault((r["size"], r["model"]), []).append(r)
-    official = {(r["size"], r.get("round", 0)): r for r in results if r["model"] == "official"}
+    official = {(r["size"], r["round"]): r for r in results if r["model"] == "official"}
     rows = []
     for (size, model), runs in groups.items():
         row = dict(runs[0], discarded=sum(r["discarded"] for r in runs), noisy=any(r["noisy"] for r in runs),
@@ -345,8 +345,8 @@ def combine_rounds(results: list[dict]) -> list[dict]:
         for key in ROUND_KEYS:
             values = [r[key] for r in runs]
             row[key], row[f"{key}_range"] = statistics.median(values), (min(values), max(values))
-            ratios = [r[key] / official[size, r.get("round", 0)][key] for r in runs
-                      if model != "official" and (size, r.get("round", 0)) in official]
+            ratios = [r[key] / official[size, r["round"]][key] for r in runs
+                      if model != "official" and (size, r["round"]) in official]
             row[f"{key}_ratio"] = statistics.median(ratios) if ratios else None
             row[f"{key}_ratio_range"] = (min(ratios), max(ratios)) if ratios else None
         row["cpu_share"] = min(r["cpu_share"] for r in runs)
@@ -466,11 +466,12 @@ def main(argv=None) -> int:
                     r = measure(cmd, ns, child_environment(model, env))
                     r.update(model=model, size=size, round=rnd)
                     results.append(r)
-    text = table(combine_rounds(results), ns, cpu)
+    rows = combine_rounds(results)
+    text = table(rows, ns, cpu)
     print(text)
     if ns.json:
         pathlib.Path(ns.json).write_text(json.dumps({"cpu": cpu, "table": text, "results": results,
-                                                      "rows": combine_rounds(results)}, indent=1) + "\n")
+                                                      "rows": rows}, indent=1) + "\n")
     return 0
 
 

@@ -235,7 +235,6 @@ def test_train_py_restarts_once_with_huge_pages(tmp_path):
     """``train.py`` re-executes itself once with the tunable, and not with
     ``DS_PMNET_HUGE_PAGES=0``: a ``sitecustomize`` on the path records ``$GLIBC_TUNABLES`` at
     every interpreter start (``--help`` then exits)."""
-    entry = ["train.py"]
     (tmp_path / "sitecustomize.py").write_text(
         "import os\nwith open(os.environ['STARTS_LOG'], 'a') as f:\n"
         "    f.write(repr(os.environ.get('GLIBC_TUNABLES')) + '\\n')\n")
@@ -243,11 +242,11 @@ def test_train_py_restarts_once_with_huge_pages(tmp_path):
     root = pathlib.Path(__file__).resolve().parents[1]
     env = huge_pages.without(dict(os.environ, DS_PMNET_HUGE_PAGES="1", STARTS_LOG=str(log),
                                   PYTHONPATH=os.pathsep.join([str(tmp_path), str(root)])))
-    out = subprocess.run([sys.executable, *entry, "--help"], env=env, cwd=root, capture_output=True, text=True)
+    out = subprocess.run([sys.executable, "train.py", "--help"], env=env, cwd=root, capture_output=True, text=True)
     assert out.returncode == 0 and "usage" in out.stdout, out.stderr[-2000:]
     starts = log.read_text().splitlines()
     expected = ["None"] if huge_pages.environment(env) is None else ["None", repr(huge_pages.TUNABLE)]
     assert starts == expected, starts
-    subprocess.run([sys.executable, *entry, "--help"], env=dict(env, DS_PMNET_HUGE_PAGES="0"), cwd=root,
+    subprocess.run([sys.executable, "train.py", "--help"], env=dict(env, DS_PMNET_HUGE_PAGES="0"), cwd=root,
                    capture_output=True, check=True)
     assert log.read_text().splitlines()[len(starts):] == ["None"]  # turned off: no restart
