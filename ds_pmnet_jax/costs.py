@@ -86,7 +86,17 @@ def view_correlation(ref_features: jax.Array, src_features: jax.Array, depth: ja
 
     Returns:
       ``[B, D, H, W, G]`` (groups last) or ``[B, G, D, H, W]`` (groups first).
+
+    ``depth`` may also be a tuple of parts ``[B, D_k, H, W]`` along D: each part is warped on
+    its own and the costs are concatenated in that order. The values are the same; the point is
+    the gradient: a part that has none (hypotheses made from ``stop_gradient`` inputs) costs no
+    derivative of its sampling positions, which one array mixing it with the others would.
     """
+    if isinstance(depth, (tuple, list)):
+        parts = [view_correlation(ref_features, src_features, d, K_ref, E_ref, K_src, E_src, groups, layout=layout,
+                                  min_z=min_z, channel_planes=channel_planes, stacked_taps=stacked_taps)
+                 for d in depth]
+        return parts[0] if len(parts) == 1 else jnp.concatenate(parts, axis=2 if layout == "groups_first" else 1)
     if layout == "groups_first" and channel_planes:
         planes, _ = geometry.warp_feature_planes(src_features, depth, K_ref, E_ref, K_src, E_src, min_z=min_z)
     else:

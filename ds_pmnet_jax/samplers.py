@@ -22,6 +22,7 @@ Units and layout (docs/design.md §1-§6):
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -398,6 +399,49 @@ def sort_hypotheses(t: jax.Array) -> jax.Array:
 
 
 sort_hypotheses.defvjp(lambda t: jax.vjp(lambda x: jnp.sort(x, axis=1), t), lambda vjp_fn, g: vjp_fn(g))
+
+
+def hypothesis_order(t: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The ascending order of a hypothesis stack ``t [B, D, H, W]`` along D, ties kept in their
+    order (a stable sort's), both ways: ``(order, rank)``, each ``[B, D, H, W]`` int32, with
+    ``jnp.take_along_axis(t, order, 1)`` sorted and ``rank`` the inverse permutation (the place
+    of each entry: ``rank_i = #{j: t_j < t_i} + #{j < i: t_j = t_i}``). For values without NaN.
+
+    Counted with ``D^2`` elementwise comparisons a pixel: for the few tens of hypotheses a level
+    has, cheaper than XLA:CPU's comparison sort of a non-minor axis. Not differentiable
+    (integers).
+    """
+    num = t.shape[1]
+    earlier = np.tril(np.ones((num, num), bool), -1)[None, :, :, None, None]  # [i, j]: j < i
+    ti, tj = t[:, :, None], t[:, None, :]
+    rank = jnp.sum((tj < ti) | ((tj == ti) & earlier), axis=2, dtype=jnp.int32)
+    places = jnp.arange(num, dtype=jnp.int32)
+    # order[d] is the one i with rank_i = d.
+    order = jnp.sum(jnp.where(rank[:, :, None] == places[None, None, :, None, None],
+                              places[None, :, None, None, None], 0), axis=1, dtype=jnp.int32)
+    return order, rank
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
+def apply_order(x: jax.Array, order: jax.Array, rank: jax.Array, axis: int = 1) -> jax.Array:
+    """``x`` with its entries along ``axis`` put in the order of :func:`hypothesis_order`:
+    ``take_along_axis(x, order, axis)``, so ``apply_order(t, *hypothesis_order(t))`` is
+    ``jnp.sort(t, axis=1)``.
+
+    ``order`` and ``rank`` have ``x``'s number of dimensions and broadcast against it
+    (``order[..., None]`` for a groups-last cost volume ``[B, D, H, W, G]``). The gradient is the
+    inverse permutation's gather, ``take_along_axis(g, rank, axis)``, where
+    ``take_along_axis``'s own is a scatter-add.
+    """
+    return _take(x, order, axis)
+
+
+def _take(x, index, axis):
+    return jnp.take_along_axis(x, jnp.broadcast_to(index, x.shape), axis=axis, mode="promise_in_bounds")
+
+
+apply_order.defvjp(lambda x, order, rank, axis: (_take(x, order, axis), rank),
+                   lambda axis, rank, g: (_take(g, rank, axis), None, None))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -17,6 +17,7 @@ from ds_pmnet_jax.modules.matcher import (
     ROW_TILE_HALO,
     ProbabilisticMatcher,
     matcher_by_row_tiles,
+    resolve_warp_parts,
     resolve_warp_taps,
     row_tiles,
     window_rows,
@@ -148,6 +149,50 @@ def test_stacked_warp_taps_compute_the_same_training_step_with_one_gather_per_vi
         return len(rows.findall(str(jax.make_jaxpr(fn)(*inputs))))
 
     assert (gathers("separate", True), gathers("auto", True), gathers("auto", False)) == (4, 1, 4)
+
+
+def test_hypotheses_in_parts_compute_the_same_training_step():
+    """The hypotheses as two unsorted parts, one of them detached (training's perturbation), give
+    the outputs, BatchNorm updates and gradients of the one sorted stack, each part's gradient
+    that of its hypotheses in the stack (with training's groups-last layout; groups first, the
+    same outputs in eval mode); "auto" splits for training only."""
+    assert [resolve_warp_parts(w, t) for w in ("auto", "sorted", "split") for t in (False, True)] == [
+        False, True, False, False, True, True]
+    with pytest.raises(ValueError, match="warp_parts"):
+        resolve_warp_parts("halves", True)
+    with pytest.raises(ValueError, match="warp_parts"):
+        DSPMNetConfig(warp_parts="halves")
+    kwargs = dict(groups=4, uncertainty_channels=(8, 4), regulariser_channels=4, layout="groups_last")
+    ref, src, t, *rest = _matcher_inputs(seed=11)
+    module = ProbabilisticMatcher(**kwargs)
+    variables = _perturb(module.init(jax.random.key(0), ref, src, t, *rest))
+    cot = jax.random.normal(jax.random.key(5), t.shape[:1] + t.shape[2:])
+    # Interleaved: the concatenation (odd places, then even) is far from sorted.
+    odd, even = t[:, 1::2], t[:, ::2]
+
+    def step(hypotheses):
+        def loss(variables, ref, src, live):
+            out, updates = module.apply(variables, ref, src, hypotheses(live), *rest, True, mutable=["batch_stats"])
+            return jnp.sum(out["t"] * cot) + jnp.sum(out["e_sigma2"]), (out, updates)
+
+        return jax.grad(loss, argnums=(0, 1, 2, 3), has_aux=True)(variables, ref, src, even)
+
+    def interleave(odd, even):
+        return jnp.stack([even, odd], axis=2).reshape(t.shape)
+
+    grads, (out, updates) = step(lambda live: (jax.lax.stop_gradient(odd), live))
+    want_grads, (want, want_updates) = step(lambda live: interleave(odd, live))
+    np.testing.assert_array_equal(out["hypotheses"], t)
+    np.testing.assert_array_equal(want["hypotheses"], t)
+    for key in want:
+        np.testing.assert_allclose(out[key], want[key], rtol=1e-5, atol=1e-6, err_msg=key)
+    for a, b in zip(jax.tree_util.tree_leaves((grads, updates)), jax.tree_util.tree_leaves((want_grads, want_updates))):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+    assert float(jnp.abs(grads[3]).max()) > 0  # the live part's gradient flows through its warp
+    first = ProbabilisticMatcher(**{**kwargs, "layout": "groups_first"})
+    got = first.apply(variables, ref, src, (odd, even), *rest)
+    for key, value in first.apply(variables, ref, src, t, *rest).items():
+        np.testing.assert_allclose(got[key], value, rtol=1e-5, atol=1e-6, err_msg=f"groups first {key}")
 
 
 def test_features_per_view_is_the_batched_pyramid():

@@ -390,6 +390,33 @@ def test_sort_hypotheses_values_and_gradient_match_sort(num):
     assert [len(s.sorting_network_layers(n)) for n in (16, 24, 32)] == [10, 15, 15]
 
 
+@pytest.mark.parametrize("num", [2, 7, 16, 24])
+def test_hypothesis_order_is_a_stable_argsort_and_apply_order_sorts_with_sorts_gradient(num):
+    rng = np.random.default_rng(100 + num)
+    t = rng.uniform(size=(2, num, 5, 6)).astype(np.float32)
+    t[0, : num // 2] = 1.0  # ties (the clamp at d_min makes them)
+    t[1, -1] = t[1, 0]
+    order, rank = s.hypothesis_order(jnp.asarray(t))
+    stable = np.argsort(t, axis=1, kind="stable")
+    np.testing.assert_array_equal(order, stable)
+    inverse = np.empty_like(stable)
+    np.put_along_axis(inverse, stable, np.arange(num)[None, :, None, None], axis=1)
+    np.testing.assert_array_equal(rank, inverse)
+    np.testing.assert_array_equal(s.apply_order(jnp.asarray(t), order, rank), np.sort(t, axis=1))
+    # The gradient is jnp.sort's (ties included: a stable sort's routing), and on a volume with
+    # a trailing channel axis each place's cotangent goes back to the entry placed there.
+    w = rng.normal(size=t.shape).astype(np.float32)
+    np.testing.assert_array_equal(jax.grad(lambda x: jnp.sum(w * s.apply_order(x, order, rank)))(jnp.asarray(t)),
+                                  jax.grad(lambda x: jnp.sum(w * jnp.sort(x, axis=1)))(jnp.asarray(t)))
+    x = rng.normal(size=t.shape + (3,)).astype(np.float32)
+    g = rng.normal(size=x.shape).astype(np.float32)
+    y, vjp = jax.vjp(lambda a: s.apply_order(a, order[..., None], rank[..., None], 1), jnp.asarray(x))
+    np.testing.assert_array_equal(y, np.take_along_axis(x, stable[..., None], axis=1))
+    expected = np.zeros_like(x)
+    np.put_along_axis(expected, stable[..., None].repeat(3, axis=-1), g, axis=1)
+    np.testing.assert_array_equal(vjp(jnp.asarray(g))[0], expected)
+
+
 def test_sort_hypotheses_compiles_to_one_minimum_and_maximum_per_layer():
     # XLA:CPU makes no multi-output loops: the network written plane by plane compiled to one
     # loop per output plane, each recomputing the comparators its plane depends on (thousands of

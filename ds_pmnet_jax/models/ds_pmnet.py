@@ -32,7 +32,14 @@ import jax.numpy as jnp
 
 from ds_pmnet_jax import geometry, samplers
 from ds_pmnet_jax.modules.features import FeaturePyramid, features_per_view
-from ds_pmnet_jax.modules.matcher import LAYOUTS, WARP_TAPS, ProbabilisticMatcher, matcher_by_row_tiles
+from ds_pmnet_jax.modules.matcher import (
+    LAYOUTS,
+    WARP_PARTS,
+    WARP_TAPS,
+    ProbabilisticMatcher,
+    matcher_by_row_tiles,
+    resolve_warp_parts,
+)
 from ds_pmnet_jax.modules.plane_indicator import PlaneIndicator, base_pattern, fixed_flow, upsample_flow
 
 NUM_LEVELS = 4
@@ -92,6 +99,12 @@ class DSPMNetConfig:
       warp_taps: whether the matchers' channel-row warps gather the four bilinear taps as one
         array: ``"auto"`` (stacked for training, separate for inference), ``"stacked"`` or
         ``"separate"``; the same function, a speed setting (``modules.matcher.resolve_warp_taps``).
+      warp_parts: whether the matchers of levels 2-4 get their hypotheses as the perturbation
+        and the propagation, unsorted, each part warped on its own (the perturbation's warp then
+        has no position gradient) and the cost sorted after the views, or as one sorted stack:
+        ``"auto"`` (parts for training, sorted for inference), ``"split"`` or ``"sorted"``; the
+        same function, a speed setting (``modules.matcher.resolve_warp_parts``). A matcher on
+        row windows always gets the sorted stack.
     """
 
     feature_channels: tuple = (64, 32, 16, 8)
@@ -124,6 +137,7 @@ class DSPMNetConfig:
     matcher_layout: str = "auto"
     warp_channel_planes: tuple = (False, False, False, True)
     warp_taps: str = "auto"
+    warp_parts: str = "auto"
 
     # Old field names still read from saved configs and overrides (ds_pmnet_jax.config).
     RENAMED: ClassVar[dict] = {"eps": "perturbation_range"}
@@ -145,6 +159,8 @@ class DSPMNetConfig:
             raise ValueError(f"DSPMNetConfig.matcher_layout must be one of {LAYOUTS}, got {self.matcher_layout!r}")
         if self.warp_taps not in WARP_TAPS:
             raise ValueError(f"DSPMNetConfig.warp_taps must be one of {WARP_TAPS}, got {self.warp_taps!r}")
+        if self.warp_parts not in WARP_PARTS:
+            raise ValueError(f"DSPMNetConfig.warp_parts must be one of {WARP_PARTS}, got {self.warp_parts!r}")
         if len(self.regulariser_depth_blocks) != 3 or min(self.regulariser_depth_blocks) < 1:
             raise ValueError("DSPMNetConfig.regulariser_depth_blocks needs three values >= 1, got "
                              f"{self.regulariser_depth_blocks}")
@@ -226,6 +242,7 @@ class DSPMNet(nn.Module):
         dmin = depth_range[:, 0, None, None]
         dmax = depth_range[:, 1, None, None]
         mu = e_sigma2 = prob = None
+        split = resolve_warp_parts(cfg.warp_parts, train)
         for level in range(1, NUM_LEVELS + 1):
             h, w = sizes[level - 1]
             if level == 1:
@@ -247,7 +264,7 @@ class DSPMNet(nn.Module):
                         parts.append(samplers.flow_gather_coarse(jax.lax.stop_gradient(mu), flow))
                     else:
                         parts.append(samplers.flow_gather(mu_up, flow))
-                hyps = samplers.sort_hypotheses(jnp.concatenate(parts, axis=1))
+                hyps = tuple(parts)
             K_l = geometry.intrinsics_at_level(K, level, NUM_LEVELS, xnp=jnp)
             matcher_kwargs = dict(groups=cfg.groups[level - 1], uncertainty_channels=cfg.uncertainty_channels,
                                   regulariser_channels=cfg.regulariser_channels,
@@ -256,14 +273,18 @@ class DSPMNet(nn.Module):
                                   min_z=cfg.min_z, layout=cfg.matcher_layout,
                                   warp_channel_planes=bool(cfg.warp_channel_planes[level - 1]),
                                   warp_taps=cfg.warp_taps)
-            matcher_in = (feats[level - 1][:, 0], feats[level - 1][:, 1:], hyps, depth_range, K_l, E)
-            volume = hyps.shape[1] * h * w
+            volume = cfg.num_hypotheses(level) * h * w
             tiles = -(-volume // cfg.eval_tile_size) if cfg.eval_tile_size > 0 else 1
-            if tiles > 1 and not train and not self.is_initializing():
+            tiled = tiles > 1 and not train and not self.is_initializing()
+            if isinstance(hyps, tuple) and (tiled or not split):  # the row windows slice one stack
+                hyps = samplers.sort_hypotheses(jnp.concatenate(hyps, axis=1))
+            matcher_in = (feats[level - 1][:, 0], feats[level - 1][:, 1:], hyps, depth_range, K_l, E)
+            if tiled:
                 res = matcher_by_row_tiles(self, matcher_kwargs, tiles, *matcher_in, name=f"matcher{level}")
             else:
                 res = ProbabilisticMatcher(**matcher_kwargs, name=f"matcher{level}")(*matcher_in, train)
             mu, e_sigma2, prob = res["t"], res["e_sigma2"], res["prob"]
+            hyps = res["hypotheses"]
             out["depths"].append(geometry.t_to_depth(mu, dmin, dmax, xnp=jnp))
             out["t"].append(mu)
             out["hypotheses"].append(geometry.t_to_depth(hyps, dmin[:, None], dmax[:, None], xnp=jnp))

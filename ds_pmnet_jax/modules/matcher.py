@@ -25,6 +25,7 @@ from ds_pmnet_jax.modules.shared_scan import shared_variable_scan
 
 LAYOUTS = ("auto", "groups_first", "groups_last")
 WARP_TAPS = ("auto", "separate", "stacked")
+WARP_PARTS = ("auto", "sorted", "split")
 
 
 def resolve_layout(layout: str, train: bool) -> str:
@@ -54,6 +55,22 @@ def resolve_warp_taps(warp_taps: str, train: bool) -> bool:
     if warp_taps not in WARP_TAPS:
         raise ValueError(f"matcher warp_taps must be one of {WARP_TAPS}, got {warp_taps!r}")
     return warp_taps == "stacked" or (warp_taps == "auto" and train)
+
+
+def resolve_warp_parts(warp_parts: str, train: bool) -> bool:
+    """Whether DS-PMNet hands a matcher its hypotheses as the parts they were made of (the
+    perturbation, then the propagation), unsorted: ``"auto"`` does so for training only.
+
+    The same function either way. The perturbation's hypotheses come from the detached previous
+    estimate, so they have no gradient; warped on their own, they cost no derivative of their
+    sampling positions, which the one sorted stack mixing them with the propagated hypotheses
+    (whose gradient trains the plane flow) pays for all of them. The matcher sorts the unified
+    cost before its regulariser (``samplers.hypothesis_order``). Evaluated, nothing has a
+    gradient and the sorted stack runs the one warp.
+    """
+    if warp_parts not in WARP_PARTS:
+        raise ValueError(f"matcher warp_parts must be one of {WARP_PARTS}, got {warp_parts!r}")
+    return warp_parts == "split" or (warp_parts == "auto" and train)
 
 
 class UncertaintyBranch(nn.Module):
@@ -154,8 +171,14 @@ class ProbabilisticMatcher(nn.Module):
     Call with ``ref_features [B, H, W, C]``, ``src_features [B, S, H, W, C]``, hypotheses
     ``t [B, D, H, W]`` (normalised inverse depth, sorted), ``depth_range [B, 2]``, and the
     cameras at this scale ``K [B, V, 3, 3]``, ``E [B, V, 4, 4]`` (view 0 the reference).
+    ``t`` may instead be a tuple of parts ``[B, D_k, H, W]`` (``sum D_k = D``), together in any
+    order: each part is warped on its own (:func:`resolve_warp_parts` says why) and the matcher
+    sorts the hypotheses and the unified cost before its regulariser, a stable sort as
+    ``jnp.sort``'s, so the outputs are those of the sorted concatenation (up to the rounding of
+    the sums over D, taken in another order).
 
-    Returns a dict: ``t`` ``[B, H, W]`` (the expectation), ``prob`` ``[B, D, H, W]``,
+    Returns a dict: ``t`` ``[B, H, W]`` (the expectation), ``hypotheses`` ``[B, D, H, W]`` (the
+    sorted hypotheses ``prob`` is over), ``prob`` ``[B, D, H, W]``,
     ``alpha`` ``[B, S, H, W, 2]``, ``sigma2`` ``[B, S, H, W]``, ``visibility`` ``[B, S, H, W]``,
     ``e_sigma2`` ``[B, H, W]`` (``sum u_i sigma2_i / (sum u_i + 1e-5)``, z units).
 
@@ -184,10 +207,17 @@ class ProbabilisticMatcher(nn.Module):
 
     @nn.compact
     def __call__(self, ref_features, src_features, t, depth_range, K, E, train: bool = False):
+        in_parts = isinstance(t, (tuple, list))
+        parts = tuple(t) if in_parts else (t,)
+        t = parts[0] if len(parts) == 1 else jnp.concatenate(parts, axis=1)
         batch, num_hyp, height, width = t.shape
         dmin = depth_range[:, 0, None, None, None]
         dmax = depth_range[:, 1, None, None, None]
-        depth = geometry.t_to_depth(t, dmin, dmax, xnp=jnp)
+        depth = tuple(geometry.t_to_depth(p, dmin, dmax, xnp=jnp) for p in parts)
+        depth = depth[0] if len(parts) == 1 else depth
+        # With parts, the source views' steps see the hypotheses unsorted (the uncertainty
+        # branch is pointwise along D, then a max and a mean), and the regulariser sorted.
+        order = samplers.hypothesis_order(jax.lax.stop_gradient(t)) if in_parts else None
         # Training updates BatchNorm statistics view after view, so they are carried through the
         # scan; otherwise (and at init, when Flax's BatchNorm does not update) they are shared
         # read-only like the parameters.
@@ -217,6 +247,10 @@ class ProbabilisticMatcher(nn.Module):
             (sum_cost, sum_vis, sum_sigma), (alpha, sigma2, vis) = shared_variable_scan(
                 self, SourceViewStep, "views", carry, xs, *consts, **fields)
         cost = costs.weighted_view_mean((sum_cost, sum_vis), self.denominator_eps, layout)
+        if order is not None:
+            expand = (lambda a: a[:, None]) if groups_first else (lambda a: a[..., None])
+            cost = samplers.apply_order(cost, *map(expand, order), 2 if groups_first else 1)
+            t = samplers.apply_order(t, *order)
         cost = jnp.moveaxis(cost, 1, -1) if groups_first else cost  # the regulariser's convs are channels last
         e_sigma2 = sum_sigma / (sum_vis + self.denominator_eps)
         blocks = (1, 1, 1) if train else tuple(self.regulariser_depth_blocks)
@@ -224,6 +258,7 @@ class ProbabilisticMatcher(nn.Module):
         prob = jax.nn.softmax(logits, axis=1)
         return {
             "t": jnp.sum(prob * t, axis=1),
+            "hypotheses": t,
             "prob": prob,
             "alpha": jnp.swapaxes(alpha, 0, 1),
             "sigma2": jnp.swapaxes(sigma2, 0, 1),
@@ -236,7 +271,7 @@ class ProbabilisticMatcher(nn.Module):
 # visibility that weights the cost, then the regulariser's three 3x3x3 convs (3).
 ROW_TILE_HALO = 4
 # The row axis of each matcher output (without the tile axis).
-_ROW_AXIS = {"t": 1, "prob": 2, "alpha": 2, "sigma2": 2, "visibility": 2, "e_sigma2": 1}
+_ROW_AXIS = {"t": 1, "hypotheses": 2, "prob": 2, "alpha": 2, "sigma2": 2, "visibility": 2, "e_sigma2": 1}
 
 
 class _MatcherRowTile(ProbabilisticMatcher):
