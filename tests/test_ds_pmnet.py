@@ -484,18 +484,25 @@ def test_every_parameter_gets_a_finite_nonzero_gradient(trained):
     first, second = trained("plane_flow+laplace").grads
     flat = {jax.tree_util.keystr(k): np.asarray(g) for k, g in jax.tree_util.tree_leaves_with_path(first)}
     assert all(np.all(np.isfinite(g)) for g in flat.values())
-    zero = sorted(k for k, g in flat.items() if not np.any(g))
+    # The regulariser's last bias adds one constant to every hypothesis's logit, which the
+    # softmax over the hypotheses ignores: its gradient is zero but for rounding (seen: exactly
+    # 0 at level 1, up to 3e-6 of the kernel's elsewhere), at every step.
+    dead = {f"['matcher{level}']['regulariser']['conv2']['bias']" for level in range(1, 5)}
+    second_flat = {jax.tree_util.keystr(k): np.asarray(g) for k, g in jax.tree_util.tree_leaves_with_path(second)}
+    for grads in (flat, second_flat):
+        for k in dead:
+            kernel = grads[k.replace("['bias']", "['kernel']")]
+            assert np.abs(grads[k]).max() <= 1e-4 * np.abs(kernel).max(), (k, grads[k], np.abs(kernel).max())
+    zero = sorted(k for k, g in flat.items() if not np.any(g) and k not in dead)
     # At initialisation the flow predictors are zero, which zeroes exactly the gradient of the
     # plane-flow decoder trunk behind them; everything else learns from the first step.
     assert zero and all("['plane_indicator']['decoder']" in k for k in zero), zero
     assert np.any(flat["['plane_indicator']['predictor_coarse']['kernel']"])
     assert np.any(flat["['plane_indicator']['predictor_residual']['kernel']"])
     # One Adam step later the predictors are non-zero and every leaf gets a gradient.
-    leaves = jax.tree_util.tree_leaves_with_path(second)
-    assert len(leaves) == len(flat)
-    for k, g in leaves:
-        g = np.asarray(g)
-        assert np.all(np.isfinite(g)) and np.any(g), jax.tree_util.keystr(k)
+    assert second_flat.keys() == flat.keys()
+    for k, g in second_flat.items():
+        assert np.all(np.isfinite(g)) and (np.any(g) or k in dead), k
 
 
 @pytest.mark.slow
