@@ -111,6 +111,17 @@ def test_matcher_layouts_compute_the_same_function():
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
 
 
+def _training_grads(module, variables, ref, src, t, rest, cot, hypotheses=lambda t: t):
+    """Gradients of ``sum(out["t"] * cot) + sum(out["e_sigma2"])`` of one training-mode call with
+    respect to ``(variables, ref, src, t)``, with ``(out, batch_stats updates)``; the matcher gets
+    ``hypotheses(t)``."""
+    def loss(variables, ref, src, t):
+        out, updates = module.apply(variables, ref, src, hypotheses(t), *rest, True, mutable=["batch_stats"])
+        return jnp.sum(out["t"] * cot) + jnp.sum(out["e_sigma2"]), (out, updates)
+
+    return jax.grad(loss, argnums=(0, 1, 2, 3), has_aux=True)(variables, ref, src, t)
+
+
 def test_stacked_warp_taps_compute_the_same_training_step_with_one_gather_per_view():
     """Training's stacked bilinear taps ("auto" with train=True) give the outputs, BatchNorm
     updates and gradients of separate taps, and the program gathers one stack of 4 rows per
@@ -127,13 +138,8 @@ def test_stacked_warp_taps_compute_the_same_training_step_with_one_gather_per_vi
     cot = jax.random.normal(jax.random.key(4), inputs[2].shape[:1] + inputs[2].shape[2:])
 
     def step(warp_taps):
-        module = ProbabilisticMatcher(**kwargs, warp_taps=warp_taps)
-
-        def loss(variables, ref, src, t):
-            out, updates = module.apply(variables, ref, src, t, *inputs[3:], True, mutable=["batch_stats"])
-            return jnp.sum(out["t"] * cot) + jnp.sum(out["e_sigma2"]), (out, updates)
-
-        return jax.grad(loss, argnums=(0, 1, 2, 3), has_aux=True)(variables, *inputs[:3])
+        return _training_grads(ProbabilisticMatcher(**kwargs, warp_taps=warp_taps), variables, *inputs[:3],
+                               inputs[3:], cot)
 
     (grads, (out, updates)), (want_grads, (want, want_updates)) = (step(w) for w in ("auto", "separate"))
     for key in want:
@@ -170,18 +176,11 @@ def test_hypotheses_in_parts_compute_the_same_training_step():
     # Interleaved: the concatenation (odd places, then even) is far from sorted.
     odd, even = t[:, 1::2], t[:, ::2]
 
-    def step(hypotheses):
-        def loss(variables, ref, src, live):
-            out, updates = module.apply(variables, ref, src, hypotheses(live), *rest, True, mutable=["batch_stats"])
-            return jnp.sum(out["t"] * cot) + jnp.sum(out["e_sigma2"]), (out, updates)
-
-        return jax.grad(loss, argnums=(0, 1, 2, 3), has_aux=True)(variables, ref, src, even)
-
-    def interleave(odd, even):
-        return jnp.stack([even, odd], axis=2).reshape(t.shape)
+    def step(hypotheses):  # differentiated with respect to the even places, the live part
+        return _training_grads(module, variables, ref, src, even, rest, cot, hypotheses)
 
     grads, (out, updates) = step(lambda live: (jax.lax.stop_gradient(odd), live))
-    want_grads, (want, want_updates) = step(lambda live: interleave(odd, live))
+    want_grads, (want, want_updates) = step(lambda live: jnp.stack([live, odd], axis=2).reshape(t.shape))
     np.testing.assert_array_equal(out["hypotheses"], t)
     np.testing.assert_array_equal(want["hypotheses"], t)
     for key in want:

@@ -213,8 +213,8 @@ class ProbabilisticMatcher(nn.Module):
         batch, num_hyp, height, width = t.shape
         dmin = depth_range[:, 0, None, None, None]
         dmax = depth_range[:, 1, None, None, None]
-        depth = tuple(geometry.t_to_depth(p, dmin, dmax, xnp=jnp) for p in parts)
-        depth = depth[0] if len(parts) == 1 else depth
+        depth = (tuple(geometry.t_to_depth(p, dmin, dmax, xnp=jnp) for p in parts) if in_parts
+                 else geometry.t_to_depth(t, dmin, dmax, xnp=jnp))
         # With parts, the source views' steps see the hypotheses unsorted (the uncertainty
         # branch is pointwise along D, then a max and a mean), and the regulariser sorted.
         order = samplers.hypothesis_order(jax.lax.stop_gradient(t)) if in_parts else None
