@@ -23,6 +23,7 @@ Semantics follow ``torch.nn``:
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import flax.linen as nn
@@ -91,6 +92,68 @@ def _channel_product_bwd(residuals, g):
 channel_product.defvjp(_channel_product_fwd, _channel_product_bwd)
 
 
+@functools.partial(jax.custom_vjp, nondiff_argnums=(4,))
+def pointwise_bn_relu(x: jax.Array, kernel: jax.Array, scale: jax.Array, bias: jax.Array, epsilon: float):
+    """A 1x1x1 ``Conv3d(bias=False) -> BatchNorm3d (batch statistics) -> ReLU`` on a
+    channels-last ``x [..., C_in]`` with ``kernel [C_in, C]``, ``scale`` and ``bias [C]``.
+
+    Returns ``(out [..., C], mean [C], var [C])``: the layer's output and the batch mean and
+    biased variance of ``y = x @ kernel`` (``E[y^2] - E[y]^2``, clamped at 0, as Flax's
+    ``BatchNorm`` computes them), which update the running statistics.
+
+    The same function as ``Conv3dBnReLU`` in training, computed another way. The statistics
+    come from the moments of the narrower input (``mean y = m kernel`` and ``E[y^2] = diag(
+    kernel^T S kernel)`` with ``m = E[x]``, ``S = E[x x^T]``, two products over the rows), so
+    ``y`` is never stored, and the backward is the closed form of the layer's gradient: one
+    pass for ``x^T g`` and the sum of ``g`` (``g`` the incoming gradient through the ReLU), one
+    for the input gradient, and products of ``C_in x C`` matrices for the rest. Autodiff's
+    backward instead reads and writes ``C``-channel volumes several times over.
+    """
+    return _pointwise_bn_relu_fwd(x, kernel, scale, bias, epsilon)[0]
+
+
+def _pointwise_bn_relu_fwd(x, kernel, scale, bias, epsilon):
+    rows = x.reshape(-1, x.shape[-1])
+    count = rows.shape[0]
+    m = jnp.sum(rows, axis=0) / count
+    S = jnp.dot(rows.T, rows) / count
+    mean = m @ kernel
+    raw_var = jnp.sum(kernel * (S @ kernel), axis=0) - jnp.square(mean)
+    var = jnp.maximum(0.0, raw_var)
+    inv = jax.lax.rsqrt(var + epsilon)
+    mul = scale * inv
+    out = jax.nn.relu(jnp.dot(x, kernel * mul) + (bias - mean * mul))
+    return (out, mean, var), (x, kernel, m, S, mean, inv, mul, raw_var > 0, out)
+
+
+def _pointwise_bn_relu_bwd(epsilon, residuals, cotangents):
+    # With y = x W, yhat = (y - mean) inv and out = relu(yhat scale + bias): the gradient of y
+    # is dy = mul gz + r - c yhat per channel, with gz the gradient through the ReLU,
+    # r = (g_mean - mul sum(gz)) / N and c = mul sum(gz yhat) / N - 2 g_var / (N inv) (the
+    # last two terms from the statistics' own cotangents, zero in a training step). Every
+    # sum over the rows follows from A = x^T gz, sum(gz) and the moments.
+    del epsilon
+    x, kernel, m, S, mean, inv, mul, var_positive, out = residuals
+    g, g_mean, g_var = cotangents
+    count = x.size // x.shape[-1]
+    gz = jnp.where(out > 0, g, 0.0)
+    rows_x = x.reshape(-1, x.shape[-1])
+    sum_gz = jnp.sum(gz.reshape(-1, gz.shape[-1]), axis=0)
+    A = jnp.dot(rows_x.T, gz.reshape(-1, gz.shape[-1]))  # [C_in, C]
+    grad_scale = inv * (jnp.sum(kernel * A, axis=0) - mean * sum_gz)  # sum(gz yhat)
+    grad_bias = sum_gz
+    c = jnp.where(var_positive, mul * grad_scale / count - 2.0 * g_var / (count * inv), 0.0)
+    r = (g_mean - mul * sum_gz) / count
+    # dx = dy W^T = gz (mul W^T) - x (W diag(inv c) W^T) + (r + mean inv c) W^T
+    cross = (kernel * (inv * c)) @ kernel.T
+    grad_x = jnp.dot(gz, (kernel * mul).T) - jnp.dot(x, cross) + (r + mean * inv * c) @ kernel.T
+    grad_kernel = A * mul + count * (jnp.outer(m, r) - (S @ kernel - jnp.outer(m, mean)) * (inv * c))
+    return grad_x, grad_kernel, grad_scale, grad_bias
+
+
+pointwise_bn_relu.defvjp(_pointwise_bn_relu_fwd, _pointwise_bn_relu_bwd)
+
+
 _NHWC = ("NHWC", "HWIO", "NHWC")
 
 
@@ -130,8 +193,27 @@ def _conv2d_bwd(padding, residuals, g):
 _conv2d_gemm_kernel_grad.defvjp(_conv2d_fwd, _conv2d_bwd)
 
 
+def _conv2d_by_tap_products(x: jax.Array, kernel: jax.Array, padding: tuple) -> jax.Array:
+    """A stride-1 convolution as one channel product of ``x`` with the kernel's ``kH kW`` taps
+    side by side (``[C_in, kH kW C_out]``), then a sum of those taps' maps, each shifted to its
+    offset: the same function (to float32 rounding: another summation order). Its gradient is
+    the product's two products and the shifts' slices, where XLA:CPU's convolution gradient of a
+    narrow output runs far below the rate of a product."""
+    kh, kw, cin, cout = kernel.shape
+    (top, bottom), (left, right) = padding
+    height, width = x.shape[1] + top + bottom - kh + 1, x.shape[2] + left + right - kw + 1
+    taps = channel_product(x, jnp.transpose(kernel, (2, 0, 1, 3)).reshape(cin, kh * kw * cout))
+    out = 0.0
+    for ky in range(kh):
+        for kx in range(kw):
+            t = ky * kw + kx
+            out = out + _shifted(taps[..., t * cout:(t + 1) * cout], ky - top, kx - left, height, width)
+    return out
+
+
 def conv2d(x: jax.Array, kernel: jax.Array, window_strides=(1, 1), padding=((0, 0), (0, 0)), *, lhs_dilation=None,
-           rhs_dilation=None, dimension_numbers=_NHWC, feature_group_count: int = 1, precision=None) -> jax.Array:
+           rhs_dilation=None, dimension_numbers=_NHWC, feature_group_count: int = 1, precision=None,
+           tap_products: bool = False) -> jax.Array:
     """``lax.conv_general_dilated`` for 2D convolutions (``x [N, H, W, C_in]``, ``kernel [kH, kW,
     C_in, C_out]``), with its calling convention (``nn.Conv``'s ``conv_general_dilated``).
 
@@ -142,7 +224,10 @@ def conv2d(x: jax.Array, kernel: jax.Array, window_strides=(1, 1), padding=((0, 
     forward's rate: the Plane Indicator's decoder (145-209 -> 32 channels) and its 241 -> 2
     residual head, the regulariser's 24 -> 1 output layer, the uncertainty head. With a wider
     output the shifted copies cost more than they save, so the regulariser's 12 -> 8 and
-    24 -> 8 layers keep XLA's gradient.
+    24 -> 8 layers keep XLA's gradient. ``tap_products`` computes such a narrow convolution
+    (forward and backward) by :func:`_conv2d_by_tap_products` instead, which DS-PMNet's
+    training steps use (``DSPMNetConfig.tap_products``); evaluated, the library convolution is
+    kept.
     """
     def unit(v):
         return v is None or all(int(a) == 1 for a in v)
@@ -154,7 +239,8 @@ def conv2d(x: jax.Array, kernel: jax.Array, window_strides=(1, 1), padding=((0, 
     if (dimension_numbers == nhwc and unit(window_strides) and unit(lhs_dilation) and unit(rhs_dilation)
             and feature_group_count == 1 and precision is None and not isinstance(padding, str)
             and kh * kw * cout <= 2 * cin):
-        return _conv2d_gemm_kernel_grad(x, kernel, tuple((int(lo), int(hi)) for lo, hi in padding))
+        pads = tuple((int(lo), int(hi)) for lo, hi in padding)
+        return _conv2d_by_tap_products(x, kernel, pads) if tap_products else _conv2d_gemm_kernel_grad(x, kernel, pads)
     return jax.lax.conv_general_dilated(x, kernel, window_strides, padding, lhs_dilation=lhs_dilation,
                                         rhs_dilation=rhs_dilation, dimension_numbers=dimension_numbers,
                                         feature_group_count=feature_group_count, precision=precision)
@@ -182,6 +268,7 @@ class Conv3d(nn.Module):
     kernel_init: object = None
     bias_init: object = nn.initializers.zeros
     depth_block: int = 1
+    tap_products: bool = False  # the folded 2D convolution's (conv2d)
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -201,7 +288,7 @@ class Conv3d(nn.Module):
             y = channel_product(x, kernel[0, 0, 0].astype(x.dtype))
         elif foldable:
             y = _depth_folded_conv3d(x, kernel.astype(x.dtype), self.strides[1:], tuple(self.padding[1:]),
-                                     self.kernel_dilation[1:], self.depth_block)
+                                     self.kernel_dilation[1:], self.depth_block, self.tap_products)
         else:
             y = jax.lax.conv_general_dilated(
                 x, kernel.astype(x.dtype), self.strides, list(self.padding), rhs_dilation=self.kernel_dilation,
@@ -217,7 +304,7 @@ def depth_block_size(depth: int, block: int) -> int:
 
 
 def _depth_folded_conv3d(x: jax.Array, kernel: jax.Array, strides_hw, padding_hw, dilation_hw,
-                         block: int = 1) -> jax.Array:
+                         block: int = 1, tap_products: bool = False) -> jax.Array:
     """Conv3d with stride 1, dilation 1 and "same" padding along D, as one 2D convolution.
 
     The D axis is cut into blocks of ``b = depth_block_size(D, block)`` output planes; a block
@@ -239,7 +326,7 @@ def _depth_folded_conv3d(x: jax.Array, kernel: jax.Array, strides_hw, padding_hw
     k2 = jnp.stack([jnp.pad(k, ((0, 0), (0, 0), (o, b - 1 - o), (0, 0), (0, 0))) for o in range(b)], axis=4)
     k2 = k2.reshape(kh, kw, span * cin, b * cout)
     y = conv2d(stacked.reshape((batch * (depth // b), h, w, span * cin)), k2, strides_hw, list(padding_hw),
-               rhs_dilation=dilation_hw)
+               rhs_dilation=dilation_hw, tap_products=tap_products)
     y = y.reshape((batch, depth // b) + y.shape[1:3] + (b, cout))
     return jnp.moveaxis(y, 4, 2).reshape((batch, depth) + y.shape[2:4] + (cout,))
 
@@ -256,6 +343,7 @@ def conv(
     kernel_init=torch_kernel_init,
     bias_init=nn.initializers.zeros,
     depth_block: int = 1,
+    tap_products: bool = False,
     name: str | None = None,
 ) -> nn.Module:
     """A convolution that behaves like ``torch.nn.Conv{ndim}d`` (channels last, see module doc).
@@ -266,6 +354,7 @@ def conv(
       padding: PyTorch's symmetric zero padding; ``None`` = ``dilation * (k - 1) // 2``.
       ndim: 2 (input ``[B, H, W, C]``, an ``nn.Conv``) or 3 (input ``[B, D, H, W, C]``, a
         :class:`Conv3d`; both store ``kernel`` and ``bias``).
+      tap_products: :func:`conv2d`'s (a speed setting for training; the same function).
     """
     kwargs = dict(
         kernel_size=_tuple(kernel_size, ndim, "kernel_size"),
@@ -279,10 +368,11 @@ def conv(
     )
     if ndim == 3:
         kwargs["padding"] = tuple(kwargs["padding"])
-        return Conv3d(features, depth_block=depth_block, **kwargs)
+        return Conv3d(features, depth_block=depth_block, tap_products=tap_products, **kwargs)
     if depth_block != 1:
         raise ValueError(f"depth_block applies to 3D convolutions only, got {depth_block} with ndim={ndim}")
-    return nn.Conv(features, conv_general_dilated=conv2d, **kwargs)
+    return nn.Conv(features, conv_general_dilated=functools.partial(conv2d, tap_products=True) if tap_products
+                   else conv2d, **kwargs)
 
 
 class PointwiseWeights(nn.Module):
@@ -440,6 +530,62 @@ class PointwiseConv3dBnReLU(nn.Module):
         return jnp.stack([nn.relu(p) for p in planes], axis=1)
 
 
+class _PointwiseKernel3d(nn.Module):
+    """The kernel of ``Conv3d(features, (1, 1, 1), use_bias=False)`` for a ``C_in``-channel
+    input (``kernel [1, 1, 1, C_in, features]``, its initialiser), as a matrix ``[C_in, features]``."""
+
+    features: int
+
+    @nn.compact
+    def __call__(self, in_features: int) -> jax.Array:
+        return self.param("kernel", torch_kernel_init, (1, 1, 1, in_features, self.features))[0, 0, 0]
+
+
+class _PointwiseBatchNormReLU(nn.Module):
+    """BatchNorm then ReLU of ``x @ kernel`` (``x [..., C_in]``, ``kernel [C_in, C]``), with
+    ``nn.BatchNorm``'s variables and semantics (:func:`batch_norm`); in training through
+    :func:`pointwise_bn_relu`."""
+
+    momentum: float = BN_MOMENTUM
+    epsilon: float = BN_EPSILON
+
+    @nn.compact
+    def __call__(self, x: jax.Array, kernel: jax.Array, train: bool = False) -> jax.Array:
+        n = kernel.shape[1]
+        scale = self.param("scale", nn.initializers.ones, (n,))
+        bias = self.param("bias", nn.initializers.zeros, (n,))
+        ra_mean = self.variable("batch_stats", "mean", lambda: jnp.zeros((n,), jnp.float32))
+        ra_var = self.variable("batch_stats", "var", lambda: jnp.ones((n,), jnp.float32))
+        kernel = kernel.astype(x.dtype)
+        if train:
+            out, mean, var = pointwise_bn_relu(x, kernel, scale.astype(x.dtype), bias.astype(x.dtype), self.epsilon)
+            if not self.is_initializing():
+                ra_mean.value = self.momentum * ra_mean.value + (1.0 - self.momentum) * mean
+                ra_var.value = self.momentum * ra_var.value + (1.0 - self.momentum) * var
+            return out
+        mul = scale * jax.lax.rsqrt(ra_var.value + self.epsilon)
+        return jax.nn.relu((jnp.dot(x, kernel) - ra_mean.value.astype(x.dtype)) * mul.astype(x.dtype)
+                           + bias.astype(x.dtype))
+
+
+class FusedPointwiseConv3dBnReLU(nn.Module):
+    """``Conv3d(1x1x1, bias=False) -> BatchNorm3d -> ReLU`` on a channels-last volume,
+    ``[..., C_in] -> [..., features]``, trained through :func:`pointwise_bn_relu`.
+
+    The variables are exactly those of ``Conv3dBnReLU(features, 1, padding=0)`` (``conv/kernel
+    [1, 1, 1, C_in, features]``, ``bn/scale``, ``bn/bias``, ``bn/mean``, ``bn/var``), and so is
+    the function, forward and backward, to float32 rounding: a speed setting for training
+    steps (evaluated, it is the plain product and normalisation).
+    """
+
+    features: int
+
+    @nn.compact
+    def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
+        kernel = _PointwiseKernel3d(self.features, name="conv")(x.shape[-1])
+        return _PointwiseBatchNormReLU(name="bn")(x, kernel, train)
+
+
 def _folded_pointwise_bn(params, stats, planes: list[jax.Array]) -> list[jax.Array]:
     """Eval mode of ``_PointwiseKernel -> _PlaneBatchNorm`` with the normalisation folded into
     the kernel: ``sum_i (k_io m_o) x_i + (beta_o - mean_o m_o)``, ``m = gamma / sqrt(var + eps)``.
@@ -451,14 +597,16 @@ def _folded_pointwise_bn(params, stats, planes: list[jax.Array]) -> list[jax.Arr
 
 
 def pointwise_chain(x: jax.Array, channels: Sequence[int], names: Sequence[str], train: bool = False, *,
-                    channels_first: bool = False) -> jax.Array:
+                    channels_first: bool = False, fused: bool = False) -> jax.Array:
     """A chain of 1x1x1 ``Conv3d(bias=False) -> BatchNorm3d -> ReLU`` layers, ``channels[k]``
     wide and named ``names[k]``: the embedding both PatchmatchNet's weight / similarity nets and
     DS-PMNet's uncertainty branch start with.
 
     ``[B, D, H, W, C] -> [B, D, H, W, channels[-1]]`` (:class:`Conv3dBnReLU`), or with
     ``channels_first`` ``[B, C, D, H, W] -> [B, channels[-1], D, H, W]``
-    (:class:`PointwiseConv3dBnReLU`, the same variables). A function, not a module: called
+    (:class:`PointwiseConv3dBnReLU`, the same variables). ``fused`` (channels last only) makes
+    the layers :class:`FusedPointwiseConv3dBnReLU`: the same variables and function, with the
+    closed-form gradient of :func:`pointwise_bn_relu` in training. A function, not a module: called
     inside a compact method, the layers belong to the caller, so the variable paths stay
     ``<caller>/<names[k]>/conv/kernel`` and ``.../bn/*``.
     """
@@ -467,6 +615,8 @@ def pointwise_chain(x: jax.Array, channels: Sequence[int], names: Sequence[str],
     for features, name in zip(channels, names):
         if channels_first:
             x = PointwiseConv3dBnReLU(features, name=name)(x, train)
+        elif fused:
+            x = FusedPointwiseConv3dBnReLU(features, name=name)(x, train)
         else:
             x = Conv3dBnReLU(features, 1, 1, 0, name=name)(x, train)
     return x

@@ -22,6 +22,7 @@ from ds_pmnet_jax.modules.matcher import (
     row_tiles,
     window_rows,
 )
+from ds_pmnet_jax.modules.plane_indicator import PlaneIndicator
 
 
 def _perturb(variables, scale=0.05, seed=3):
@@ -119,7 +120,7 @@ def _training_grads(module, variables, ref, src, t, rest, cot, hypotheses=lambda
         out, updates = module.apply(variables, ref, src, hypotheses(t), *rest, True, mutable=["batch_stats"])
         return jnp.sum(out["t"] * cot) + jnp.sum(out["e_sigma2"]), (out, updates)
 
-    return jax.grad(loss, argnums=(0, 1, 2, 3), has_aux=True)(variables, ref, src, t)
+    return jax.jit(jax.grad(loss, argnums=(0, 1, 2, 3), has_aux=True))(variables, ref, src, t)
 
 
 def test_stacked_warp_taps_compute_the_same_training_step_with_one_gather_per_view():
@@ -192,6 +193,60 @@ def test_hypotheses_in_parts_compute_the_same_training_step():
     got = first.apply(variables, ref, src, (odd, even), *rest)
     for key, value in first.apply(variables, ref, src, t, *rest).items():
         np.testing.assert_allclose(got[key], value, rtol=1e-5, atol=1e-6, err_msg=f"groups first {key}")
+
+
+def test_fused_embedding_and_tap_products_compute_the_same_training_step():
+    """The uncertainty embeddings trained through ``layers.pointwise_bn_relu``
+    (``fused_embedding``) and the narrow convolutions as tap products (``tap_products``), both
+    DS-PMNet's defaults, give the matcher's outputs, BatchNorm updates and gradients of the
+    autodiff layers and the convolutions, with the same variables."""
+    assert DSPMNetConfig().fused_embedding and DSPMNetConfig().tap_products
+    kwargs = dict(groups=4, uncertainty_channels=(8, 4), regulariser_channels=4, layout="groups_last")
+    inputs = _matcher_inputs(seed=12)
+    variables = _perturb(ProbabilisticMatcher(**kwargs).init(jax.random.key(0), *inputs))
+    fused_vars = ProbabilisticMatcher(**kwargs, fused_embedding=True, tap_products=True).init(
+        jax.random.key(0), *inputs)
+    assert jax.tree_util.tree_structure(fused_vars) == jax.tree_util.tree_structure(variables)
+    cot = jax.random.normal(jax.random.key(6), inputs[2].shape[:1] + inputs[2].shape[2:])
+
+    def step(fused):
+        module = ProbabilisticMatcher(**kwargs, fused_embedding=fused, tap_products=fused)
+        return _training_grads(module, variables, *inputs[:3], inputs[3:], cot)
+
+    (grads, (out, updates)), (want_grads, (want, want_updates)) = (step(f) for f in (True, False))
+    for key in want:
+        np.testing.assert_allclose(out[key], want[key], rtol=1e-5, atol=1e-6, err_msg=key)
+    for a, b in zip(jax.tree_util.tree_leaves((grads, updates)), jax.tree_util.tree_leaves((want_grads, want_updates))):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+    for name in ("embed0", "embed1"):  # the fused layers' own gradients are among those compared
+        assert float(jnp.abs(grads[0]["params"]["views"]["uncertainty"][name]["conv"]["kernel"]).max()) > 0
+
+
+def test_plane_indicator_with_tap_products_computes_the_same_training_step():
+    """The Plane Indicator's two predictors as tap products in training: the flows, BatchNorm
+    updates and gradients of the convolutions."""
+    rng = np.random.default_rng(13)
+    feats = tuple(jnp.asarray(rng.normal(size=(2, 6 * 2 ** k, 8 * 2 ** k, c)), jnp.float32)
+                  for k, c in enumerate((16, 8, 8)))
+    kwargs = dict(num_neighbors=8, corr_radius=1, width=4, num_blocks=1)
+    variables = _perturb(PlaneIndicator(**kwargs).init(jax.random.key(0), feats), scale=0.1)
+    cots = [jnp.asarray(rng.normal(size=(2, 8, 6 * 2 ** k, 8 * 2 ** k, 2)), jnp.float32) for k in range(3)]
+
+    def step(taps):
+        def loss(params, feats):
+            flows, upd = PlaneIndicator(**kwargs, tap_products=taps).apply(
+                {"params": params, "batch_stats": variables["batch_stats"]}, feats, True, mutable=["batch_stats"])
+            return sum(jnp.sum(f * c) for f, c in zip(flows, cots)), (flows, upd)
+
+        return jax.jit(jax.grad(loss, argnums=(0, 1), has_aux=True))(variables["params"], feats)
+
+    (grads, (flows, updates)), (want_grads, (want, want_updates)) = step(True), step(False)
+    for a, b in zip(flows, want):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+    # Each leaf to 1e-5 of its largest entry (both differ from float64 by ~2e-6 of it).
+    for a, b in zip(jax.tree_util.tree_leaves((grads, updates)), jax.tree_util.tree_leaves((want_grads, want_updates))):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5 * float(np.abs(b).max()))
+    assert float(jnp.abs(grads[0]["predictor_residual"]["kernel"]).max()) > 0
 
 
 def test_features_per_view_is_the_batched_pyramid():

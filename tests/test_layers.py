@@ -188,6 +188,70 @@ def test_pointwise_channels_first_block_is_conv3d_bn_relu():
         np.testing.assert_allclose(got_upd["batch_stats"]["bn"][key], want_upd["batch_stats"]["bn"][key], rtol=1e-5)
 
 
+@pytest.mark.parametrize("cin,cout", [(4, 16), (16, 8)])
+def test_fused_pointwise_block_trains_as_conv3d_bn_relu(cin, cout):
+    """FusedPointwiseConv3dBnReLU has Conv3dBnReLU(1x1x1)'s variables (the same tree and initial
+    values), outputs (eval and train) and BatchNorm updates, and its closed-form training
+    gradient is autodiff's of Conv3dBnReLU computed in float64; ``pointwise_bn_relu``'s
+    statistics outputs carry their own gradient too."""
+    rng = np.random.default_rng(cin)
+    x = rng.normal(0.5, 2.0, size=(2, 5, 6, 7, cin)).astype(np.float32)  # [B, D, H, W, C]
+    cot = rng.normal(size=(2, 5, 6, 7, cout)).astype(np.float32)
+    ref_module, fused = layers.Conv3dBnReLU(cout, 1, 1, 0), layers.FusedPointwiseConv3dBnReLU(cout)
+    variables = ref_module.init(jax.random.key(0), jnp.asarray(x))
+    fused_vars = fused.init(jax.random.key(0), jnp.asarray(x))
+    assert jax.tree_util.tree_structure(fused_vars) == jax.tree_util.tree_structure(variables)
+    for a, b in zip(jax.tree_util.tree_leaves(fused_vars), jax.tree_util.tree_leaves(variables)):
+        np.testing.assert_array_equal(a, b)  # the same initial values from the same key
+    gamma, beta, mean, var = (a.astype(np.float32) for a in _bn_vars(rng, cout))
+    w = rng.normal(0, 0.5, (1, 1, 1, cin, cout)).astype(np.float32)
+    variables = {"params": {"conv": {"kernel": w}, "bn": {"scale": gamma, "bias": beta}},
+                 "batch_stats": {"bn": {"mean": mean, "var": var}}}
+    np.testing.assert_allclose(fused.apply(variables, jnp.asarray(x)), ref_module.apply(variables, jnp.asarray(x)),
+                               rtol=1e-5, atol=1e-5)
+
+    def loss(module, params, x):
+        out, updates = module.apply({"params": params, "batch_stats": variables["batch_stats"]}, x, train=True,
+                                    mutable=["batch_stats"])
+        return jnp.sum(out * cot.astype(out.dtype)), (out, updates)
+
+    (got_loss, (got, got_upd)), got_grads = jax.value_and_grad(
+        lambda p, x: loss(fused, p, x), argnums=(0, 1), has_aux=True)(variables["params"], jnp.asarray(x))
+    with jax.enable_x64(True):
+        params64 = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), variables["params"])
+        (want_loss, (want, want_upd)), want_grads = jax.value_and_grad(
+            lambda p, x: loss(ref_module, p, x), argnums=(0, 1), has_aux=True)(params64, jnp.asarray(x, jnp.float64))
+        want_grads = jax.tree_util.tree_map(np.asarray, want_grads)
+        want, want_upd = np.asarray(want), jax.tree_util.tree_map(np.asarray, want_upd)
+    assert got.dtype == jnp.float32 and float(jnp.mean(got > 0)) > 0.3  # ReLU active and inactive
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
+    for key in ("mean", "var"):
+        np.testing.assert_allclose(got_upd["batch_stats"]["bn"][key], want_upd["batch_stats"]["bn"][key], rtol=1e-5)
+    for a, b in zip(jax.tree_util.tree_leaves(got_grads), jax.tree_util.tree_leaves(want_grads)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5 * np.abs(b).max())
+    # The statistics' cotangents (zero in a training step, whose loss never reads them).
+    a, b = rng.normal(size=(2, cout))
+    kernel, scale, bias = w[0, 0, 0], jnp.asarray(gamma), jnp.asarray(beta)
+
+    def with_stats(x, kernel, scale, bias):
+        out, mean, var = layers.pointwise_bn_relu(x, kernel, scale, bias, EPS)
+        return jnp.sum(out * cot) + jnp.sum(mean * a) + jnp.sum(var * b)
+
+    def plain(x, kernel, scale, bias):
+        y = jnp.dot(x, kernel)
+        mean = jnp.mean(y, axis=(0, 1, 2, 3))
+        var = jnp.mean(jnp.square(y - mean), axis=(0, 1, 2, 3))
+        out = jax.nn.relu((y - mean) * scale / jnp.sqrt(var + EPS) + bias)
+        return jnp.sum(out * cot) + jnp.sum(mean * a) + jnp.sum(var * b)
+
+    got = jax.grad(with_stats, argnums=(0, 1, 2, 3))(jnp.asarray(x), kernel, scale, bias)
+    with jax.enable_x64(True):
+        want = jax.grad(plain, argnums=(0, 1, 2, 3))(*(jnp.asarray(v, jnp.float64) for v in (x, kernel, gamma, beta)))
+        want = [np.asarray(v) for v in want]
+    for g, w_ in zip(got, want):
+        np.testing.assert_allclose(g, w_, rtol=1e-4, atol=1e-5 * np.abs(w_).max())
+
+
 def test_plane_conv2d_is_the_channels_last_conv_on_planes():
     """PlaneConv2d has conv(features, 3)'s variables (the same tree and initial values) and, on a
     channels-first map, its output, checked against a numpy loop over the taps."""
@@ -442,6 +506,45 @@ def test_conv2d_kernel_gradient_as_one_product_is_the_convolutions(shape, paddin
     # The gradient takes the product: the forward and input-gradient convolutions, no third.
     counts = _conv_primitives(jax.grad(lambda b: jnp.sum(layers.conv2d(x, b, (1, 1), padding) * cot)), k)
     assert counts == {"conv_general_dilated": 2, "dot_general": 1}
+
+
+@pytest.mark.parametrize("shape, padding", [
+    ((4, 9, 11, 24, 1, 3, 3), ((1, 1), (1, 1))),   # the regulariser's output layer, folded
+    ((2, 7, 8, 16, 2, 3, 5), ((0, 2), (2, 1))),    # asymmetric padding, a 3x5 kernel: 30 <= 2 x 16
+])
+def test_conv2d_by_tap_products_is_the_convolution(shape, padding):
+    """``conv2d(tap_products=True)`` on a narrow output: the values and both gradients of
+    ``lax.conv_general_dilated`` and of a float64 loop over the taps, with no convolution left
+    in its program, forward or backward; a wide output keeps the convolution."""
+    n, h, w, cin, cout, kh, kw = shape
+    rng = np.random.default_rng(cin + 1)
+    x = jnp.asarray(rng.normal(size=(n, h, w, cin)), jnp.float32)
+    k = jnp.asarray(rng.normal(size=(kh, kw, cin, cout)), jnp.float32)
+
+    def lax_conv(a, b):
+        return jax.lax.conv_general_dilated(a, b, (1, 1), padding, dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+    def taps(a, b):
+        return layers.conv2d(a, b, (1, 1), padding, tap_products=True)
+
+    (top, bottom), (left, right) = padding
+    xp = np.pad(np.asarray(x, np.float64), ((0, 0), (top, bottom), (left, right), (0, 0)))
+    ho, wo = h + top + bottom - kh + 1, w + left + right - kw + 1
+    loop = sum(np.einsum("nhwi,io->nhwo", xp[:, ky:ky + ho, kx:kx + wo], np.asarray(k, np.float64)[ky, kx])
+               for ky in range(kh) for kx in range(kw))
+    out = taps(x, k)
+    np.testing.assert_allclose(np.asarray(out), loop, rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(out), np.asarray(lax_conv(x, k)), rtol=1e-5, atol=1e-4)
+    cot = jnp.asarray(rng.normal(size=out.shape), jnp.float32)
+    got = jax.grad(lambda a, b: jnp.sum(taps(a, b) * cot), argnums=(0, 1))(x, k)
+    want = jax.grad(lambda a, b: jnp.sum(lax_conv(a, b) * cot), argnums=(0, 1))(x, k)
+    for a, b in zip(got, want):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-4)
+    assert _conv_primitives(jax.grad(lambda a, b: jnp.sum(taps(a, b) * cot), argnums=(0, 1)), x, k)[
+        "conv_general_dilated"] == 0
+    wide = jnp.zeros((3, 3, 4, 8), jnp.float32)  # 72 > 2 x 4 channels: still the convolution
+    assert _conv_primitives(lambda a: layers.conv2d(a, wide, (1, 1), ((1, 1), (1, 1)), tap_products=True),
+                            jnp.zeros((1, 5, 5, 4)))["conv_general_dilated"] == 1
 
 
 def test_conv2d_keeps_the_convolutions_gradient_for_wide_outputs_and_strides():

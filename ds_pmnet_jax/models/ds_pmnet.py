@@ -105,6 +105,14 @@ class DSPMNetConfig:
         ``"auto"`` (parts for training, sorted for inference), ``"split"`` or ``"sorted"``; the
         same function, a speed setting (``modules.matcher.resolve_warp_parts``). A matcher on
         row windows always gets the sorted stack.
+      fused_embedding: whether training computes the matchers' uncertainty embeddings (the 1x1x1
+        layers, groups last) through ``layers.pointwise_bn_relu``: the batch statistics from
+        the input's moments and the gradient in closed form. The same function and variables,
+        a speed setting; inference (groups first) is unaffected.
+      tap_products: whether training computes the narrow 3x3 convolutions (the regulariser's
+        output layer, the uncertainty head, the Plane Indicator's two predictors) as one channel
+        product to the kernel's taps and a sum of the shifted taps (``layers.conv2d``'s
+        ``tap_products``): the same function, a speed setting; inference keeps the convolutions.
     """
 
     feature_channels: tuple = (64, 32, 16, 8)
@@ -138,6 +146,8 @@ class DSPMNetConfig:
     warp_channel_planes: tuple = (False, False, False, True)
     warp_taps: str = "auto"
     warp_parts: str = "auto"
+    fused_embedding: bool = True
+    tap_products: bool = True
 
     # Old field names still read from saved configs and overrides (ds_pmnet_jax.config).
     RENAMED: ClassVar[dict] = {"eps": "perturbation_range"}
@@ -232,7 +242,7 @@ class DSPMNet(nn.Module):
         if cfg.propagation == "plane_flow":
             f1, f2, f3 = PlaneIndicator(cfg.num_neighbors, cfg.base_dilation, cfg.corr_radius, cfg.decoder_width,
                                         cfg.decoder_blocks, cfg.decoder_slope, cfg.flow_upsample,
-                                        cfg.decoder_norm, name="plane_indicator")(
+                                        cfg.decoder_norm, cfg.tap_products, name="plane_indicator")(
                 tuple(f[:, 0] for f in feats[:3]), train)
             flows = (f1, f2, f3, 2.0 * upsample_flow(f3, 2, cfg.flow_upsample))
         else:
@@ -272,7 +282,8 @@ class DSPMNet(nn.Module):
                                   visibility_radius=cfg.visibility_radius, squared=cfg.visibility_squared,
                                   min_z=cfg.min_z, layout=cfg.matcher_layout,
                                   warp_channel_planes=bool(cfg.warp_channel_planes[level - 1]),
-                                  warp_taps=cfg.warp_taps)
+                                  warp_taps=cfg.warp_taps, fused_embedding=cfg.fused_embedding,
+                                  tap_products=cfg.tap_products)
             volume = cfg.num_hypotheses(level) * h * w
             tiles = -(-volume // cfg.eval_tile_size) if cfg.eval_tile_size > 0 else 1
             tiled = tiles > 1 and not train and not self.is_initializing()

@@ -81,16 +81,23 @@ class UncertaintyBranch(nn.Module):
     ``alpha = softmax(a1, a2)``, ``sigma2 = sigma1 + softplus(s)`` > sigma1. ``S_i`` is
     ``[B, G, D, H, W]`` with ``layout="groups_first"`` (the 1x1x1 layers are then
     :class:`PointwiseConv3dBnReLU`, with the variables of ``Conv3dBnReLU``), else ``[B, D, H, W, G]``.
+    ``fused_embedding``: with the groups last, the 1x1x1 layers are
+    ``layers.FusedPointwiseConv3dBnReLU`` (the same variables and function; their training
+    gradient in closed form); ``tap_products``: in training, the groups-last head is
+    ``layers.conv2d``'s tap products (the same function).
     """
 
     channels: tuple[int, int] = (16, 8)
     sigma1: float = 1.0
     layout: str = "groups_last"
+    fused_embedding: bool = False
+    tap_products: bool = False
 
     @nn.compact
     def __call__(self, cost: jax.Array, train: bool = False):
         groups_first = self.layout == "groups_first"
-        x = pointwise_chain(cost, self.channels, ("embed0", "embed1"), train, channels_first=groups_first)
+        x = pointwise_chain(cost, self.channels, ("embed0", "embed1"), train, channels_first=groups_first,
+                            fused=self.fused_embedding)
         if groups_first:
             # Max and mean over D as elementwise chains over the D planes: one pass over the
             # volume, where two reductions over a non-minor axis read it twice.
@@ -101,7 +108,7 @@ class UncertaintyBranch(nn.Module):
             out = jnp.moveaxis(PlaneConv2d(3, 3, name="head")(embedding), 1, -1)
         else:
             embedding = jnp.concatenate([jnp.max(x, axis=1), jnp.mean(x, axis=1)], axis=-1)
-            out = conv(3, 3, name="head")(embedding)
+            out = conv(3, 3, tap_products=train and self.tap_products, name="head")(embedding)
         alpha = jax.nn.softmax(out[..., :2], axis=-1)
         sigma2 = self.sigma1 + jax.nn.softplus(out[..., 2])
         return alpha, sigma2
@@ -115,7 +122,8 @@ class SourceViewStep(nn.Module):
     ``sum u S`` in the cost ``layout`` (``[B, G, D, H, W]`` or ``[B, D, H, W, G]``); ``xs =
     (src_features [B, H, W, C], K_src [B, 3, 3], E_src [B, 4, 4])``. Returns the new carry and
     ``(alpha [B, H, W, 2], sigma2 [B, H, W], visibility [B, H, W])``. ``visibility_radius`` is R2;
-    ``stacked_taps`` is ``costs.view_correlation``'s.
+    ``stacked_taps`` is ``costs.view_correlation``'s; ``fused_embedding`` and ``tap_products``
+    the uncertainty branch's.
     """
 
     groups: int
@@ -128,6 +136,8 @@ class SourceViewStep(nn.Module):
     layout: str = "groups_last"
     warp_channel_planes: bool = False
     stacked_taps: bool = False
+    fused_embedding: bool = False
+    tap_products: bool = False
 
     @nn.compact
     def __call__(self, carry, xs, ref_features, depth, K_ref, E_ref):
@@ -135,6 +145,7 @@ class SourceViewStep(nn.Module):
 
         def visibility(cost):  # the weight net: the uncertainty branch and eq. 5
             alpha, sigma2 = UncertaintyBranch(self.uncertainty_channels, self.sigma1, self.layout,
+                                              self.fused_embedding, self.tap_products,
                                               name="uncertainty")(cost, self.train)
             sigma = jnp.stack([jnp.full_like(sigma2, self.sigma1), sigma2], axis=-1)
             return samplers.visibility(alpha, sigma, self.visibility_radius, squared=self.squared), (alpha, sigma2)
@@ -152,17 +163,21 @@ class Regulariser(nn.Module):
     ``c -> 1``. ``[B, D, H, W, G] -> [B, D, H, W]`` logits. ``depth_blocks`` are the three
     layers' ``Conv3d.depth_block``: the same function, a speed setting. With these few channels,
     blocks of planes make inference faster, but in a training step they only lengthen the
-    compilation (the step runs no faster), so training uses ``(1, 1, 1)``."""
+    compilation (the step runs no faster), so training uses ``(1, 1, 1)``. ``tap_products``: in
+    training, the output layer (``3 x 8 -> 1`` channels once folded) is ``layers.conv2d``'s tap
+    products (the same function)."""
 
     channels: int = 8
     depth_blocks: tuple[int, int, int] = (1, 1, 1)
+    tap_products: bool = False
 
     @nn.compact
     def __call__(self, cost: jax.Array, train: bool = False) -> jax.Array:
         b0, b1, b2 = self.depth_blocks
         x = Conv3dBnReLU(self.channels, 3, depth_block=b0, name="conv0")(cost, train)
         x = Conv3dBnReLU(self.channels, 3, depth_block=b1, name="conv1")(x, train)
-        return Conv3d(1, (3, 3, 3), padding=((1, 1),) * 3, depth_block=b2, name="conv2")(x)[..., 0]
+        return Conv3d(1, (3, 3, 3), padding=((1, 1),) * 3, depth_block=b2, tap_products=train and self.tap_products,
+                      name="conv2")(x)[..., 0]
 
 
 class ProbabilisticMatcher(nn.Module):
@@ -189,7 +204,11 @@ class ProbabilisticMatcher(nn.Module):
     ``warp_channel_planes``: with the groups first, the warp gathers each channel from its own
     plane (``costs.view_correlation``'s ``channel_planes``; the same function, a speed setting).
     ``warp_taps``: whether the channel-row warp gathers its bilinear taps stacked
-    (:func:`resolve_warp_taps`; the same function, a speed setting).
+    (:func:`resolve_warp_taps`; the same function, a speed setting). ``fused_embedding``: with
+    the groups last, the uncertainty branch's 1x1x1 layers train through
+    ``layers.pointwise_bn_relu`` (the same function and variables, a speed setting).
+    ``tap_products``: in training, the narrow convolutions (the uncertainty head, the
+    regulariser's output layer) are ``layers.conv2d``'s tap products (a speed setting).
     """
 
     groups: int
@@ -204,6 +223,8 @@ class ProbabilisticMatcher(nn.Module):
     layout: str = "auto"
     warp_channel_planes: bool = False
     warp_taps: str = "auto"
+    fused_embedding: bool = False
+    tap_products: bool = False
 
     @nn.compact
     def __call__(self, ref_features, src_features, t, depth_range, K, E, train: bool = False):
@@ -226,7 +247,8 @@ class ProbabilisticMatcher(nn.Module):
         fields = dict(groups=self.groups, uncertainty_channels=self.uncertainty_channels, sigma1=self.sigma1,
                       visibility_radius=self.visibility_radius, squared=self.squared, min_z=self.min_z,
                       train=train, layout=layout, warp_channel_planes=self.warp_channel_planes,
-                      stacked_taps=resolve_warp_taps(self.warp_taps, train))
+                      stacked_taps=resolve_warp_taps(self.warp_taps, train), fused_embedding=self.fused_embedding,
+                      tap_products=self.tap_products)
         dtype = ref_features.dtype
         groups_first = layout == "groups_first"
         volume = ((batch, self.groups, num_hyp, height, width) if groups_first
@@ -254,7 +276,8 @@ class ProbabilisticMatcher(nn.Module):
         cost = jnp.moveaxis(cost, 1, -1) if groups_first else cost  # the regulariser's convs are channels last
         e_sigma2 = sum_sigma / (sum_vis + self.denominator_eps)
         blocks = (1, 1, 1) if train else tuple(self.regulariser_depth_blocks)
-        logits = Regulariser(self.regulariser_channels, depth_blocks=blocks, name="regulariser")(cost, train)
+        logits = Regulariser(self.regulariser_channels, depth_blocks=blocks, tap_products=self.tap_products,
+                             name="regulariser")(cost, train)
         prob = jax.nn.softmax(logits, axis=1)
         return {
             "t": jnp.sum(prob * t, axis=1),

@@ -99,6 +99,8 @@ class PlaneIndicator(nn.Module):
       shared by the three levels.
     * Both predictors are zero-initialised, so an untrained model samples exactly the fixed
       ring pattern ``gamma * base``.
+    * ``tap_products``: in training, both predictors are ``layers.conv2d``'s tap products (the
+      same function, a speed setting).
     """
 
     num_neighbors: int = 16
@@ -109,6 +111,7 @@ class PlaneIndicator(nn.Module):
     negative_slope: float = 0.1
     flow_upsample: str = "bilinear"
     decoder_norm: str = "per_level"
+    tap_products: bool = False
 
     @nn.compact
     def __call__(self, ref_features: tuple[jax.Array, jax.Array, jax.Array], train: bool = False):
@@ -124,9 +127,10 @@ class PlaneIndicator(nn.Module):
         base = fixed_flow(pattern, b, h, w, 1)
         corr = costs.intra_view_correlation(phi1, self.corr_radius)
         hidden = trunk(jnp.concatenate([corr, samplers.flow_to_channels(base)], axis=-1), train, 1)
-        pred = conv(2 * self.num_neighbors, 3, kernel_init=zeros, name="predictor_coarse")(hidden)
+        taps = train and self.tap_products
+        pred = conv(2 * self.num_neighbors, 3, kernel_init=zeros, tap_products=taps, name="predictor_coarse")(hidden)
         flows = [base + samplers.flow_from_channels(pred)]
-        residual_head = conv(2, 3, kernel_init=zeros, name="predictor_residual")
+        residual_head = conv(2, 3, kernel_init=zeros, tap_products=taps, name="predictor_residual")
         for level, phi in ((2, ref_features[1]), (3, ref_features[2])):
             gamma = 2 ** (level - 1)
             guide = gamma * upsample_flow(flows[0], gamma, self.flow_upsample)  # [B, M, H, W, 2]
