@@ -137,9 +137,9 @@ def _pointwise_bn_relu_bwd(epsilon, residuals, cotangents):
     g, g_mean, g_var = cotangents
     count = x.size // x.shape[-1]
     gz = jnp.where(out > 0, g, 0.0)
-    rows_x = x.reshape(-1, x.shape[-1])
-    sum_gz = jnp.sum(gz.reshape(-1, gz.shape[-1]), axis=0)
-    A = jnp.dot(rows_x.T, gz.reshape(-1, gz.shape[-1]))  # [C_in, C]
+    rows_gz = gz.reshape(-1, gz.shape[-1])
+    sum_gz = jnp.sum(rows_gz, axis=0)
+    A = jnp.dot(x.reshape(-1, x.shape[-1]).T, rows_gz)  # [C_in, C]
     grad_scale = inv * (jnp.sum(kernel * A, axis=0) - mean * sum_gz)  # sum(gz yhat)
     grad_bias = sum_gz
     c = jnp.where(var_positive, mul * grad_scale / count - 2.0 * g_var / (count * inv), 0.0)
@@ -459,6 +459,25 @@ class Conv3dBnReLU(_ConvBnBase):
         return nn.relu(x)
 
 
+def _batch_norm_variables(module: nn.Module, n: int):
+    """``nn.BatchNorm``'s variables for ``n`` channels, made in ``module`` (inside its compact
+    method): ``params`` ``scale``, ``bias`` and the running ``batch_stats`` ``mean``, ``var``.
+    Returns ``(scale, bias, (mean, var))``, the last two as Flax variables."""
+    scale = module.param("scale", nn.initializers.ones, (n,))
+    bias = module.param("bias", nn.initializers.zeros, (n,))
+    ra_mean = module.variable("batch_stats", "mean", lambda: jnp.zeros((n,), jnp.float32))
+    ra_var = module.variable("batch_stats", "var", lambda: jnp.ones((n,), jnp.float32))
+    return scale, bias, (ra_mean, ra_var)
+
+
+def _update_running_statistics(module: nn.Module, running, mean: jax.Array, var: jax.Array) -> None:
+    """``running = momentum running + (1 - momentum) batch`` for the ``(mean, var)`` variables of
+    :func:`_batch_norm_variables`, as ``nn.BatchNorm`` does in training (not while initialising)."""
+    if not module.is_initializing():
+        for variable, batch in zip(running, (mean, var)):
+            variable.value = module.momentum * variable.value + (1.0 - module.momentum) * batch
+
+
 class _PlaneBatchNorm(nn.Module):
     """``nn.BatchNorm`` (PyTorch's defaults, see :func:`batch_norm`) over a list of channel planes.
 
@@ -474,19 +493,13 @@ class _PlaneBatchNorm(nn.Module):
 
     @nn.compact
     def __call__(self, planes: list[jax.Array], train: bool = False) -> list[jax.Array]:
-        n = len(planes)
-        scale = self.param("scale", nn.initializers.ones, (n,))
-        bias = self.param("bias", nn.initializers.zeros, (n,))
-        ra_mean = self.variable("batch_stats", "mean", lambda: jnp.zeros((n,), jnp.float32))
-        ra_var = self.variable("batch_stats", "var", lambda: jnp.ones((n,), jnp.float32))
+        scale, bias, running = _batch_norm_variables(self, len(planes))
         if train:
             mean = jnp.stack([jnp.mean(p) for p in planes])
             var = jnp.maximum(0.0, jnp.stack([jnp.mean(jnp.square(p)) for p in planes]) - jnp.square(mean))
-            if not self.is_initializing():
-                ra_mean.value = self.momentum * ra_mean.value + (1.0 - self.momentum) * mean
-                ra_var.value = self.momentum * ra_var.value + (1.0 - self.momentum) * var
+            _update_running_statistics(self, running, mean, var)
         else:
-            mean, var = ra_mean.value, ra_var.value
+            mean, var = (v.value for v in running)
         mul = scale * jax.lax.rsqrt(var + self.epsilon)
         return [(p - mean[i].astype(p.dtype)) * mul[i].astype(p.dtype) + bias[i].astype(p.dtype)
                 for i, p in enumerate(planes)]
@@ -551,21 +564,15 @@ class _PointwiseBatchNormReLU(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array, kernel: jax.Array, train: bool = False) -> jax.Array:
-        n = kernel.shape[1]
-        scale = self.param("scale", nn.initializers.ones, (n,))
-        bias = self.param("bias", nn.initializers.zeros, (n,))
-        ra_mean = self.variable("batch_stats", "mean", lambda: jnp.zeros((n,), jnp.float32))
-        ra_var = self.variable("batch_stats", "var", lambda: jnp.ones((n,), jnp.float32))
+        scale, bias, running = _batch_norm_variables(self, kernel.shape[1])
         kernel = kernel.astype(x.dtype)
         if train:
             out, mean, var = pointwise_bn_relu(x, kernel, scale.astype(x.dtype), bias.astype(x.dtype), self.epsilon)
-            if not self.is_initializing():
-                ra_mean.value = self.momentum * ra_mean.value + (1.0 - self.momentum) * mean
-                ra_var.value = self.momentum * ra_var.value + (1.0 - self.momentum) * var
+            _update_running_statistics(self, running, mean, var)
             return out
-        mul = scale * jax.lax.rsqrt(ra_var.value + self.epsilon)
-        return jax.nn.relu((jnp.dot(x, kernel) - ra_mean.value.astype(x.dtype)) * mul.astype(x.dtype)
-                           + bias.astype(x.dtype))
+        mean, var = (v.value for v in running)
+        mul = scale * jax.lax.rsqrt(var + self.epsilon)
+        return jax.nn.relu((jnp.dot(x, kernel) - mean.astype(x.dtype)) * mul.astype(x.dtype) + bias.astype(x.dtype))
 
 
 class FusedPointwiseConv3dBnReLU(nn.Module):

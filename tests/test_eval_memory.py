@@ -199,9 +199,11 @@ def test_fused_embedding_and_tap_products_compute_the_same_training_step():
     """The uncertainty embeddings trained through ``layers.pointwise_bn_relu``
     (``fused_embedding``) and the narrow convolutions as tap products (``tap_products``), both
     DS-PMNet's defaults, give the matcher's outputs, BatchNorm updates and gradients of the
-    autodiff layers and the convolutions, with the same variables."""
+    autodiff layers and the convolutions, with the same variables; the uncertainty head and the
+    regulariser's output layer then leave the program's convolutions."""
     assert DSPMNetConfig().fused_embedding and DSPMNetConfig().tap_products
-    kwargs = dict(groups=4, uncertainty_channels=(8, 4), regulariser_channels=4, layout="groups_last")
+    # (8, 8): the head reads 16 channels, narrow for its 3x3x3 outputs, as DS-PMNet's does.
+    kwargs = dict(groups=4, uncertainty_channels=(8, 8), regulariser_channels=4, layout="groups_last")
     inputs = _matcher_inputs(seed=12)
     variables = _perturb(ProbabilisticMatcher(**kwargs).init(jax.random.key(0), *inputs))
     fused_vars = ProbabilisticMatcher(**kwargs, fused_embedding=True, tap_products=True).init(
@@ -221,10 +223,18 @@ def test_fused_embedding_and_tap_products_compute_the_same_training_step():
     for name in ("embed0", "embed1"):  # the fused layers' own gradients are among those compared
         assert float(jnp.abs(grads[0]["params"]["views"]["uncertainty"][name]["conv"]["kernel"]).max()) > 0
 
+    def convolutions(fused):  # in the training forward, the source-view loop's body traced once
+        module = ProbabilisticMatcher(**kwargs, fused_embedding=fused, tap_products=fused)
+        fn = lambda *a: module.apply(variables, *a, True, mutable=["batch_stats"])  # noqa: E731
+        return str(jax.make_jaxpr(fn)(*inputs)).count("conv_general_dilated")
+
+    assert (convolutions(False), convolutions(True)) == (4, 2)  # head, conv0, conv1, conv2; then conv0, conv1
+
 
 def test_plane_indicator_with_tap_products_computes_the_same_training_step():
     """The Plane Indicator's two predictors as tap products in training: the flows, BatchNorm
-    updates and gradients of the convolutions."""
+    updates and gradients of the convolutions, and the predictors' convolutions gone from the
+    program (the residual one applied at levels 2 and 3; the coarse one is too wide)."""
     rng = np.random.default_rng(13)
     feats = tuple(jnp.asarray(rng.normal(size=(2, 6 * 2 ** k, 8 * 2 ** k, c)), jnp.float32)
                   for k, c in enumerate((16, 8, 8)))
@@ -247,6 +257,14 @@ def test_plane_indicator_with_tap_products_computes_the_same_training_step():
     for a, b in zip(jax.tree_util.tree_leaves((grads, updates)), jax.tree_util.tree_leaves((want_grads, want_updates))):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5 * float(np.abs(b).max()))
     assert float(jnp.abs(grads[0]["predictor_residual"]["kernel"]).max()) > 0
+
+    def convolutions(taps):
+        fn = lambda f: PlaneIndicator(**kwargs, tap_products=taps).apply(  # noqa: E731
+            variables, f, True, mutable=["batch_stats"])
+        return str(jax.make_jaxpr(fn)(feats)).count("conv_general_dilated")
+
+    # The trunk's first block at 3 levels, the coarse predictor, the residual one twice.
+    assert (convolutions(False), convolutions(True)) == (6, 4)
 
 
 def test_features_per_view_is_the_batched_pyramid():
