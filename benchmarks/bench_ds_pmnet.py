@@ -57,6 +57,8 @@ def _profile(compiled, args: tuple, top: int) -> dict:
         ops = bench_train_step._profile_table(trace_dir, compiled.as_text())
     modules = collections.Counter()
     for op in ops:
+        if op["op"].startswith("while."):  # a loop's event spans its body's operations, counted themselves
+            continue
         parts = [x for x in op["op_name"].split("/") if x and not x.startswith("jit(")]
         modules["/".join(parts[:2])] += op["ms"]
     return {"modules": modules.most_common(12), "ops": ops[:top]}

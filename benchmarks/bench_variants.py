@@ -39,6 +39,8 @@ def main(argv=None) -> int:
     p.add_argument("--size", default="800x600", help="WIDTHxHEIGHT (multiples of 8)")
     p.add_argument("--variant", action="append", default=[], help="model config overrides, ';'-separated")
     p.add_argument("--rounds", type=int, default=4, help="timed forwards per variant, alternated")
+    p.add_argument("--profile", type=int, default=0, help="then trace this many forwards per variant, alternated, "
+                   "and print the medians of each model module's operation time")
     ns = p.parse_args(argv)
     variants = ns.variant or [""]
     sys.path.insert(0, str(ROOT))
@@ -86,7 +88,34 @@ def main(argv=None) -> int:
         diff = float(np.max(np.abs(depth[i] - depth[0])))
         print(f"| {variant or '(as shipped)'} | {compile_s[i]:.1f} | {medians[i]:.3f} | {min(times[i]):.3f}-"
               f"{max(times[i]):.3f} | {medians[i] / medians[0]:.2f} | {diff:.3g} |")
+    if ns.profile:
+        _print_profiles(variants, compiled, variables, args, ns.profile)
     return 0
+
+
+def _print_profiles(variants, compiled, variables, args, rounds: int) -> None:
+    """Trace ``rounds`` forwards of each variant, alternated, and print the medians of the XLA
+    operations' time per model module (``bench_ds_pmnet``'s first two path components): the
+    profiler's time per operation moves less with this VM's drift than a forward's wall time."""
+    import collections
+
+    import bench_ds_pmnet
+    import numpy as np
+
+    per_variant = [collections.defaultdict(list) for _ in variants]
+    for _ in range(rounds):
+        for i, c in enumerate(compiled):
+            modules = dict(bench_ds_pmnet._profile(c, (variables, *args), 0)["modules"])
+            for name in set(modules) | set(per_variant[i]):
+                per_variant[i][name].append(modules.get(name, 0.0))
+            per_variant[i]["(all)"].append(sum(modules.values()))
+    names = sorted(per_variant[0], key=lambda n: -np.median(per_variant[0][n]))[:9]
+    print(f"\noperation time per module (ms), median of {rounds} traced forwards per variant\n")
+    print("| variant | " + " | ".join(names) + " |")
+    print("|---|" + "---|" * len(names))
+    for variant, table in zip(variants, per_variant):
+        cells = " | ".join(f"{np.median(table.get(n, [0.0])):.0f}" for n in names)
+        print(f"| {variant or '(as shipped)'} | {cells} |")
 
 
 if __name__ == "__main__":

@@ -117,10 +117,10 @@ def view_correlation(ref_features: jax.Array, src_features: jax.Array, depth: ja
         world->camera.
       groups: G; layout: ``"groups_last"`` or ``"groups_first"``; min_z: the warp's validity
         threshold on the source depth.
-      channel_planes: with the groups first, gather each channel from its own plane
-        (``geometry.warp_feature_planes``): the same values, faster where the feature map is
-        larger than the cache, slower (and longer to compile) where it is small and has many
-        channels. Ignored with the groups last.
+      channel_planes: with the groups first, gather each group's channels from their own
+        zero-bordered block (``geometry.warp_feature_planes`` with ``block = C / G``): the same
+        values, faster where the feature map is larger than the cache. Ignored with the groups
+        last.
       stacked_taps: the channel-row warp gathers its four bilinear taps as one array
         (``geometry.bilinear_sample``'s speed setting for differentiation). Ignored with
         ``channel_planes``.
@@ -142,7 +142,9 @@ def view_correlation(ref_features: jax.Array, src_features: jax.Array, depth: ja
                  for d in depth]
         return parts[0] if len(parts) == 1 else jnp.concatenate(parts, axis=2 if layout == "groups_first" else 1)
     if layout == "groups_first" and channel_planes:
-        planes, _ = geometry.warp_feature_planes(src_features, depth, K_ref, E_ref, K_src, E_src, min_z=min_z)
+        # Read a group's channels together: the fused correlation of a group reads those only.
+        planes, _ = geometry.warp_feature_planes(src_features, depth, K_ref, E_ref, K_src, E_src, min_z=min_z,
+                                                 block=src_features.shape[-1] // groups)
     else:
         warped, _ = geometry.warp_features(src_features, depth, K_ref, E_ref, K_src, E_src, min_z=min_z,
                                            stacked_taps=stacked_taps, xnp=jnp)

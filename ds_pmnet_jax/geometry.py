@@ -237,26 +237,52 @@ def bilinear_sample(
     return out, inside
 
 
-def bilinear_sample_planes(image: Array, coords: Array) -> tuple[list[Array], Array]:
+def bilinear_sample_planes(image: Array, coords: Array, *, block: int = 1) -> tuple[list[Array], Array]:
     """:func:`bilinear_sample_batch` (zeros padding, JAX only) returning one array per channel.
 
     ``image [B, H, W, C]``, ``coords [B, ..., 2]`` (pixels ``(x, y)``) -> ``([C arrays
     [B, ...]], inside [B, ...])``, the same values as the channels of ``bilinear_sample_batch``.
-    Each channel is gathered from its own plane, so a fused consumer that reads a few channels
-    at a time (the group-wise correlation) sweeps those planes only, where a gather of
-    channel rows brings every channel of the map through the cache.
+
+    The map gets a one-pixel zero border and is read in blocks of ``block`` channels (which
+    must divide C): block ``k`` is a ``[B (H + 2), (W + 2) block]`` array holding each pixel's
+    channels ``k block .. (k + 1) block - 1`` side by side, and one gather of a ``2 x 2 block``
+    window at ``(y0, x0)`` reads a point's four taps of them. A point is first clamped into
+    ``[-1, W] x [-1, H]`` (NaN to -1), where every tap lies in the bordered map and a tap outside
+    the image reads the border's zero, so no tap needs its own index or validity test. Where the
+    fused consumer reads a few channels at a time (the group-wise correlation, with ``block``
+    its group size), it sweeps only those blocks, where a gather of channel rows brings every
+    channel of the map through the cache. The taps are summed in the order of
+    :func:`bilinear_sample`'s.
     """
     batch, height, width, channels = image.shape
+    if channels % block:
+        raise ValueError(f"block={block} must divide the channel count {channels}")
     x, y = coords[..., 0], coords[..., 1]
     inside = (x >= 0) & (x <= width - 1) & (y >= 0) & (y <= height - 1)
-    planes = jnp.moveaxis(image, -1, 1).reshape(batch, channels, height * width)
-    # The batch's planes are flattened into one: offset each batch element's indices.
-    offset = jnp.arange(batch, dtype=jnp.int32).reshape((batch,) + (1,) * (coords.ndim - 2)) * (height * width)
-    taps = [(offset + index, w) for index, w in _bilinear_taps(x, y, height, width, image.dtype, jnp)]
+    # Comparisons, not jnp.clip: they send NaN to -1 (a tap of zeros), as the per-tap tests did.
+    x = jnp.where(x >= -1.0, jnp.where(x <= width, x, float(width)), -1.0)
+    y = jnp.where(y >= -1.0, jnp.where(y <= height, y, float(height)), -1.0)
+    x0 = jnp.minimum(jnp.floor(x), width - 1.0)
+    y0 = jnp.minimum(jnp.floor(y), height - 1.0)
+    wx1, wy1 = x - x0, y - y0
+    weights = ((1.0 - wx1) * (1.0 - wy1), wx1 * (1.0 - wy1), (1.0 - wx1) * wy1, wx1 * wy1)
+    weights = [w.astype(image.dtype) for w in weights]
+    blocks = channels // block
+    padded = jnp.pad(image, ((0, 0), (1, 1), (1, 1), (0, 0)))
+    rows = padded.reshape(batch, height + 2, width + 2, blocks, block).transpose(3, 0, 1, 2, 4)
+    rows = rows.reshape(blocks, batch * (height + 2), (width + 2) * block)
+    batch_row = jnp.arange(batch, dtype=jnp.int32).reshape((batch,) + (1,) * (coords.ndim - 2)) * (height + 2)
+    start = jnp.stack([batch_row + y0.astype(jnp.int32) + 1, (x0.astype(jnp.int32) + 1) * block], axis=-1)
+    # The window of a clamped point is always inside the bordered map; CLIP (XLA's own clamp of
+    # the start) keeps any other start in bounds too.
+    dims = jax.lax.GatherDimensionNumbers(offset_dims=(coords.ndim - 1, coords.ndim), collapsed_slice_dims=(),
+                                          start_index_map=(0, 1))
     out = []
-    for c in range(channels):
-        plane = planes[:, c].reshape(-1)
-        out.append(sum(plane.at[index].get(mode="promise_in_bounds") * w for index, w in taps))
+    for k in range(blocks):
+        taps = jax.lax.gather(rows[k], start, dims, (2, 2 * block), mode=jax.lax.GatherScatterMode.CLIP)
+        for j in range(block):
+            out.append(taps[..., 0, j] * weights[0] + taps[..., 0, block + j] * weights[1]
+                       + taps[..., 1, j] * weights[2] + taps[..., 1, block + j] * weights[3])
     return out, inside
 
 
@@ -272,11 +298,12 @@ def bilinear_sample_batch(image: Array, coords: Array, *, padding: str = "zeros"
 
 
 def warp_feature_planes(src_features: Array, depth: Array, K_ref: Array, E_ref: Array, K_src: Array, E_src: Array,
-                        *, min_z: float = 1e-3) -> tuple[list[Array], Array]:
+                        *, min_z: float = 1e-3, block: int = 1) -> tuple[list[Array], Array]:
     """:func:`warp_features` (JAX only) with the warped features as one ``[B, D, H, W]`` array
-    per channel (:func:`bilinear_sample_planes`); ``valid`` as there."""
+    per channel (:func:`bilinear_sample_planes`, read ``block`` channels at a time); ``valid``
+    as there."""
     coords, in_front = reproject_hypotheses(depth, K_ref, E_ref, K_src, E_src, min_z=min_z, xnp=jnp)
-    planes, inside = bilinear_sample_planes(src_features, coords)
+    planes, inside = bilinear_sample_planes(src_features, coords, block=block)
     return planes, in_front & inside
 
 

@@ -152,12 +152,51 @@ def test_warp_equals_naive_per_pixel_loop():
     np.testing.assert_allclose(warped_np, expected, atol=1e-5)
     np.testing.assert_array_equal(valid_np, expected_valid)
     # One plane per channel (the groups-first correlation's warp): the same values and mask.
-    planes, valid_planes = g.warp_feature_planes(
-        jnp.asarray(feats), jnp.asarray(depth), jnp.asarray(Ks, jnp.float32), jnp.asarray(E_ref, jnp.float32),
-        jnp.asarray(Ks, jnp.float32), jnp.asarray(E_src, jnp.float32))
-    assert len(planes) == C and planes[0].shape == (B, D, H, W)
-    np.testing.assert_allclose(np.stack(planes, axis=-1), expected, atol=1e-5)
-    np.testing.assert_array_equal(np.asarray(valid_planes), expected_valid)
+    for block in (1, 3):  # C = 3: one channel, or all three, per gathered block
+        planes, valid_planes = g.warp_feature_planes(
+            jnp.asarray(feats), jnp.asarray(depth), jnp.asarray(Ks, jnp.float32), jnp.asarray(E_ref, jnp.float32),
+            jnp.asarray(Ks, jnp.float32), jnp.asarray(E_src, jnp.float32), block=block)
+        assert len(planes) == C and planes[0].shape == (B, D, H, W)
+        np.testing.assert_allclose(np.stack(planes, axis=-1), expected, atol=1e-5)
+        np.testing.assert_array_equal(np.asarray(valid_planes), expected_valid)
+
+
+def test_bilinear_sample_planes_reads_zeros_outside_by_blocks():
+    """The zero-bordered block gather at the edges: points on the border, just outside it (one
+    tap in), far outside, the warp's -1e4 sentinel and NaN (zeros, as the per-tap tests give),
+    against the naive loop; and the image gradient against its closed form (each tap's weight
+    times the cotangent, summed into the tap's pixel)."""
+    rng = np.random.default_rng(5)
+    B, H, W, C = 2, 5, 7, 4
+    img = rng.normal(size=(B, H, W, C)).astype(np.float32)
+    pts = rng.uniform(-2.5, 8.5, size=(B, 3, 9, 2)).astype(np.float32)
+    pts[0, 0] = [[0, 0], [W - 1, H - 1], [-0.5, 2.25], [W - 0.5, 1.5], [3.5, -0.75], [2.25, H - 0.2],
+                 [-1e4, -1e4], [np.nan, 1.0], [1e4, 2.0]]
+    expected = np.zeros(pts.shape[:-1] + (C,))
+    grad = np.zeros(img.shape)
+    cot = rng.normal(size=expected.shape)
+    for idx in np.ndindex(pts.shape[:-1]):
+        x, y = pts[idx]
+        if np.isnan(x) or np.isnan(y):
+            continue
+        expected[idx] = _naive_bilinear_zeros(img[idx[0]], x, y)
+        x0, y0 = int(np.floor(x)), int(np.floor(y))
+        for yy, wy in ((y0, 1 - (y - y0)), (y0 + 1, y - y0)):
+            for xx, wx in ((x0, 1 - (x - x0)), (x0 + 1, x - x0)):
+                if 0 <= xx < W and 0 <= yy < H:
+                    grad[idx[0], yy, xx] += wx * wy * cot[idx]
+    assert np.abs(expected[0, 0, 2:6]).min() > 0  # one tap in: not all zeros
+    for block in (1, 2, 4):
+        fn = jax.jit(lambda i, p, block=block: g.bilinear_sample_planes(i, p, block=block))
+        planes, inside = fn(jnp.asarray(img), jnp.asarray(pts))
+        np.testing.assert_allclose(np.stack(planes, axis=-1), expected, atol=1e-5)
+        np.testing.assert_array_equal(np.asarray(inside), (pts[..., 0] >= 0) & (pts[..., 0] <= W - 1)
+                                      & (pts[..., 1] >= 0) & (pts[..., 1] <= H - 1))
+        got = jax.grad(lambda i, block=block: sum(jnp.sum(q * cot[..., c]) for c, q in enumerate(
+            g.bilinear_sample_planes(i, jnp.asarray(pts), block=block)[0])))(jnp.asarray(img))
+        np.testing.assert_allclose(np.asarray(got), grad, atol=1e-5)
+    with pytest.raises(ValueError, match="block=3 must divide the channel count 4"):
+        g.bilinear_sample_planes(jnp.asarray(img), jnp.asarray(pts), block=3)
 
 
 def _render_plane(K, E, H, W, n, c):
