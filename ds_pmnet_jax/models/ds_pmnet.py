@@ -93,7 +93,8 @@ class DSPMNetConfig:
         function and variables, a speed and compile-time trade-off
         (``modules.matcher.resolve_layout``).
       warp_channel_planes: per level, with the groups-first layout only: the warp gathers each
-        feature channel from its own plane (``geometry.warp_feature_planes``), the same function.
+        correlation group's channels from their own zero-bordered block, one gather for a point's
+        four taps (``geometry.warp_feature_planes`` with ``block = C / G``), the same function.
         It is faster on the finest level, whose 8-channel map is larger than the CPU's caches,
         and slower on the coarse levels' small maps with 16 to 64 channels.
       warp_taps: whether the matchers' channel-row warps gather the four bilinear taps as one

@@ -202,8 +202,9 @@ class ProbabilisticMatcher(nn.Module):
     function and variables either way). ``regulariser_depth_blocks`` are the regulariser's
     ``depth_blocks`` for inference; training uses ``(1, 1, 1)``. ``visibility_radius`` is R2;
     ``denominator_eps`` keeps the two visibility-weighted means finite where ``sum u_i`` is 0.
-    ``warp_channel_planes``: with the groups first, the warp gathers each channel from its own
-    plane (``costs.view_correlation``'s ``channel_planes``; the same function, a speed setting).
+    ``warp_channel_planes``: with the groups first, the warp gathers each group's channels from
+    their own block (``costs.view_correlation``'s ``channel_planes``; the same function, a speed
+    setting).
     ``warp_taps``: whether the channel-row warp gathers its bilinear taps stacked
     (:func:`resolve_warp_taps`; the same function, a speed setting). ``fused_embedding``: with
     the groups last, the uncertainty branch's 1x1x1 layers train through
