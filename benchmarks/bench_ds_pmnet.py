@@ -57,11 +57,9 @@ def _profile(compiled, args: tuple, top: int) -> dict:
         ops = bench_train_step._profile_table(trace_dir, compiled.as_text())
     modules = collections.Counter()
     for op in ops:
-        if op["op"].startswith("while."):  # a loop's event spans its body's operations, counted themselves
-            continue
         parts = [x for x in op["op_name"].split("/") if x and not x.startswith("jit(")]
         modules["/".join(parts[:2])] += op["ms"]
-    return {"modules": modules.most_common(12), "ops": ops[:top]}
+    return {"modules": modules.most_common(), "ops": ops[:top]}
 
 
 def child(height: int, width: int, views: int, runs: int, cache_dir: str | None, model_name: str = "ds_pmnet",
@@ -161,8 +159,8 @@ def main(argv=None) -> int:
         if "profile" in r:
             total = sum(ms for _, ms in r["profile"]["modules"])
             print(f"\n{r['model']} {r['size']}, {r['views']} views: one profiled forward, by module ({total:.0f} ms "
-                  "in these)")
-            for name, ms in r["profile"]["modules"]:
+                  "of operations; the 12 largest)")
+            for name, ms in r["profile"]["modules"][:12]:
                 print(f"{ms:9.1f} ms  {name}")
             print("the costliest XLA operations:")
             for x in r["profile"]["ops"]:

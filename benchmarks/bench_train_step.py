@@ -75,13 +75,15 @@ def _profile_table(trace_dir: str, hlo_text: str, top: int | None = None) -> lis
     HLO metadata. Operations XLA inserted or rewrote itself carry none (the layout copies
     ``transpose_copy_fusion.*``, some convolutions of a kernel gradient); they are listed with
     ``INSERTED`` as their path, and :func:`_profile_groups` totals them as the pass
-    ``inserted``."""
+    ``inserted``. Loops (``while``) are left out: their events span their bodies' operations."""
     import jax
 
-    meta = {}
+    meta, loops = {}, set()
     for line in hlo_text.splitlines():
         m = re.match(r"\s*(?:ROOT )?%?([\w.\-]+) = (.*)", line)
         if m:
+            if re.search(r"\bwhile\(", m.group(2)):
+                loops.add(m.group(1))
             found = re.search(r"metadata=\{([^}]*)\}", m.group(2))
             fields = dict(re.findall(r'(\w+)="?([^" ]*(?: [^=" ]+)*)"?', found.group(1))) if found else {}
             meta[m.group(1)] = fields or {"op_name": INSERTED}
@@ -97,7 +99,8 @@ def _profile_table(trace_dir: str, hlo_text: str, top: int | None = None) -> lis
     rows = []  # only XLA operations: host-side events (jit dispatch and the like) are no HLO instructions
     for name, (ns, count) in totals.items():
         m = meta.get(name)
-        if m:
+        # A loop's event spans its body's operations, which have events of their own.
+        if m and name not in loops:
             rows.append({"op": name, "ms": ns / 1e6, "count": count, "op_name": m.get("op_name", ""),
                          "source": f"{m.get('source_file', '?').split('/')[-1]}:{m.get('source_line', '?')}"})
     rows.sort(key=lambda r: -r["ms"])
