@@ -13,7 +13,11 @@ config's synthetic scenes (``data.synthetic``: the step's cost does not depend o
 ``--baseline-tree`` imports the package from another checkout (for instance ``git worktree add
 /tmp/base <commit>``), so "x times faster than before" is a ratio from one run on one CPU.
 ``--variant`` runs the same tree with config overrides. ``--rounds N`` measures every run N
-times, alternating them, and the table gives the median with its range. The table's header names the CPU and
+times, alternating them, and the table gives the median with its range. ``--interleave`` keeps
+every run's process waiting after its compile and first step, and times single steps of each in
+turn (``interleave.take_turns``, ``--runs`` per run): the speed-up is then the median of the
+ratios between steps of one turn, taken seconds apart, where this VM's speed moves by tens of
+percent between processes started minutes apart. The table's header names the CPU and
 its vector extensions; a measurement during which other processes used the CPU (the process's
 CPU time below ``--min-cpu-share`` of the machine's busy time) is repeated, and the count of
 discarded runs is printed.
@@ -45,13 +49,9 @@ import subprocess
 import sys
 import time
 
+import interleave  # stdlib-only, as this module at import: both run under any interpreter
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-
-
-def _busy_jiffies() -> int:
-    fields = pathlib.Path("/proc/stat").read_text().splitlines()[0].split()[1:]
-    values = [int(v) for v in fields]
-    return sum(values) - values[3] - values[4]  # everything but idle and iowait
 
 
 def _batch(cfg):
@@ -167,6 +167,14 @@ def child(args) -> dict:
     # The first step from the same initial state and batch: equal across runs up to float32
     # rounding when the variants compute the same function.
     first = {"loss": float(metrics["loss"]), "grad_norm": float(metrics["grad_norm"])}
+    if args.serve:
+        def one_step():
+            nonlocal state, metrics
+            state, metrics = compiled(state, gbatch)
+            jax.block_until_ready(metrics)
+
+        interleave.serve(one_step, {"init_s": init_s, "compile_s": compile_s, **first})
+        return {}
     times, faults = [], []
     for _ in range(args.runs):
         faults0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
@@ -203,7 +211,8 @@ def child_environment(tree: str, environ, overrides: dict[str, str]) -> dict[str
                               (pathlib.Path(tree) / "ds_pmnet_jax" / "huge_pages.py").is_file())
 
 
-def run_child(tree: str, config: str, overrides: list[str], ns) -> dict:
+def child_spec(tree: str, config: str, overrides: list[str], ns) -> dict:
+    """The child measuring ``tree`` with ``overrides``: ``{"cmd", "env", "preexec"}``."""
     cmd = [sys.executable, __file__, "--child", "--tree", tree, "--config", config, "--runs", str(ns.runs),
            "--batch", ns.batch]
     cmd += (["--profile", str(ns.profile), "--profile-dir", ns.profile_dir, "--profile-depth", str(ns.profile_depth)]
@@ -222,10 +231,16 @@ def run_child(tree: str, config: str, overrides: list[str], ns) -> dict:
 
         def preexec():
             os.sched_setaffinity(0, {core})
+    return {"cmd": cmd, "env": env, "preexec": preexec}
+
+
+def run_child(tree: str, config: str, overrides: list[str], ns) -> dict:
+    spec = child_spec(tree, config, overrides, ns)
+    cmd, env, preexec = spec["cmd"], spec["env"], spec["preexec"]
     for attempt in range(ns.attempts):
-        busy0, usage0 = _busy_jiffies(), os.times()
+        busy0, usage0 = interleave.busy_jiffies(), os.times()
         proc = subprocess.run(cmd, capture_output=True, text=True, env=env, preexec_fn=preexec)
-        busy1, usage1 = _busy_jiffies(), os.times()
+        busy1, usage1 = interleave.busy_jiffies(), os.times()
         if proc.returncode:
             raise RuntimeError(f"{tree} {overrides}: the child failed\n{proc.stderr[-3000:]}")
         result = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -269,13 +284,21 @@ def main(argv=None) -> int:
                    "operation's time is then its CPU work)")
     p.add_argument("--attempts", type=int, default=3)
     p.add_argument("--min-cpu-share", type=float, default=0.9)
+    p.add_argument("--interleave", action="store_true",
+                   help="keep every run's process waiting after its compile and time single steps of each in "
+                   "turn (--runs per run and round), so each speed-up is between steps taken seconds apart")
     p.add_argument("--json", default="")
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--serve", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--tree", default=str(ROOT), help=argparse.SUPPRESS)
     p.add_argument("--batch", default="", help=argparse.SUPPRESS)
     ns = p.parse_args(argv)
+    if ns.interleave and ns.profile:
+        p.error("--profile traces whole runs: leave out --interleave")
     if ns.child:
-        print(json.dumps(child(ns)))
+        out = child(ns)
+        if not ns.serve:
+            print(json.dumps(out))
         return 0
     # Here, not at the top: the child imports the package from the tree it measures.
     import tempfile
@@ -302,7 +325,20 @@ def main(argv=None) -> int:
     # minutes, so a ratio is taken between medians of runs made side by side.
     rounds: list[list[dict]] = [[] for _ in runs]
     try:
-        for round_ in range(ns.rounds):
+        for round_ in range(ns.rounds if ns.interleave else 0):
+            # Every turn of single steps counts as a round: the speed-ups are then between steps
+            # taken seconds apart.
+            specs = {label: child_spec(tree, config, overrides, ns) for label, tree, overrides in runs}
+            for spec in specs.values():
+                spec["cmd"].append("--serve")
+            print(f"round {round_ + 1} of {ns.rounds}:", file=sys.stderr, flush=True)
+            taken = interleave.take_turns(specs, ns.runs, attempts=ns.attempts, min_cpu_share=ns.min_cpu_share)
+            for i, (label, _, _) in enumerate(runs):
+                ready = {k: v for k, v in taken[label]["ready"].items() if k != "ready"}
+                rounds[i] += [{**ready, "label": label, "step_s": c["wall_s"], "times": [c["wall_s"]],
+                               "faults": c["faults"], "cpu_share": c["cpu_share"], "discarded": c["discarded"],
+                               "noisy": c["noisy"]} for c in taken[label]["calls"]]
+        for round_ in range(0 if ns.interleave else ns.rounds):
             for i, (label, tree, overrides) in enumerate(runs):
                 print(f"measuring {label}, round {round_ + 1} of {ns.rounds} (compiling...)", file=sys.stderr,
                       flush=True)
@@ -320,19 +356,26 @@ def main(argv=None) -> int:
                             faults=float(np.median([r["faults"] for r in rs])),
                             discarded=sum(r["discarded"] for r in rs), noisy=any(r.get("noisy") for r in rs)))
     base = results[0]
-    print(f"| run | state init (s) | compile (s) | step (s, median of {ns.runs}; of the rounds' medians) "
-          f"| speed-up{' (within the rounds)' if ns.rounds > 1 else ''} | page faults per step | first loss "
-          "| first grad norm | discarded |")
+    turns = len(base["round_steps"])
+    step_head = (f"step (s, median of {turns} single steps taken in turn)" if ns.interleave
+                 else f"step (s, median of {ns.runs}; of the rounds' medians)")
+    speed_head = (" (median and range within the turns)" if ns.interleave
+                  else " (within the rounds)" if ns.rounds > 1 else "")
+    print(f"| run | state init (s) | compile (s) | {step_head} | speed-up{speed_head} | page faults per step "
+          "| first loss | first grad norm | discarded |")
     print("|---|---|---|---|---|---|---|---|---|")
     for r in results:
         noisy = " (noisy)" if r.get("noisy") else ""
-        spread = f" ({min(r['round_steps']):.3f}-{max(r['round_steps']):.3f})" if ns.rounds > 1 else ""
+        several = turns > 1
+        spread = f" ({min(r['round_steps']):.3f}-{max(r['round_steps']):.3f})" if several else ""
         # With rounds, also the range of the speed-ups within each round (the baseline's step of
-        # that round over this run's), which this VM's drift between rounds does not move.
+        # that round over this run's), which this VM's drift between rounds does not move; with
+        # --interleave the speed-up is their median, each between steps taken seconds apart.
         within = [b / x for b, x in zip(base["round_steps"], r["round_steps"])]
-        rounds_range = f" ({min(within):.2f}-{max(within):.2f})" if ns.rounds > 1 and r is not base else ""
+        rounds_range = f" ({min(within):.2f}-{max(within):.2f})" if several and r is not base else ""
+        speed_up = float(np.median(within)) if ns.interleave else base["step_s"] / r["step_s"]
         print(f"| {r['label']} | {r['init_s']:.1f} | {r['compile_s']:.1f} | {r['step_s']:.3f}{spread}{noisy} | "
-              f"{base['step_s'] / r['step_s']:.2f}x{rounds_range} | {r['faults']:,.0f} | {r['loss']:.6g} | "
+              f"{speed_up:.2f}x{rounds_range} | {r['faults']:,.0f} | {r['loss']:.6g} | "
               f"{r['grad_norm']:.6g} | {r['discarded']} |")
     for r in results:
         if "profile" in r:

@@ -27,8 +27,8 @@ import sys
 import tempfile
 import time
 
-import bench_train_step
 import bench_vs_official
+import interleave
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -70,13 +70,13 @@ def main(argv=None) -> int:
         runtime.release_freed_memory()
         depth.append(np.asarray(jax.block_until_ready(compiled[-1](variables, *args))["depth"]))
     times = [[] for _ in variants]
-    busy0, own0 = bench_train_step._busy_jiffies(), os.times()
+    busy0, own0 = interleave.busy_jiffies(), os.times()
     for _ in range(ns.rounds):
         for i, c in enumerate(compiled):
             t0 = time.perf_counter()
             jax.block_until_ready(c(variables, *args))
             times[i].append(time.perf_counter() - t0)
-    machine = (bench_train_step._busy_jiffies() - busy0) / os.sysconf("SC_CLK_TCK")
+    machine = (interleave.busy_jiffies() - busy0) / os.sysconf("SC_CLK_TCK")
     own = sum(getattr(os.times(), k) - getattr(own0, k) for k in ("user", "system"))
     medians = [float(np.median(t)) for t in times]
     print(f"{ns.model}, DTU scan24 view 0, {ns.size}, 5 views, batch 1; CPU: {runtime.cpu_description()}; "

@@ -48,6 +48,14 @@ count is the port's, the same network. ``--rounds N`` measures every model N tim
 alternating, and prints the medians over the rounds with their ranges; each ratio is then the
 median of the ratios within a round, so a drift of this VM's speed between rounds (often larger
 than the differences sought) cancels out of it.
+
+``--interleave`` compares forwards seconds apart instead of processes minutes apart: every model's
+process is started in turn (each first call alone on the machine) and then waits on its stdin;
+the parent asks each for one timed forward in turn, ``--runs`` times, rotating the order, and
+each ratio is between the forwards of one turn (the table gives their median and range). A
+forward with less than ``--min-cpu-share`` of the machine's busy time is repeated. The first
+call and peak RSS are each process's own; ``--rounds`` repeats the whole with fresh processes.
+The processes wait side by side, so the machine needs the sum of their memory.
 """
 
 from __future__ import annotations
@@ -62,8 +70,8 @@ import sys
 import tempfile
 import time
 
-import bench_patchmatchnet  # stdlib-only at import, like bench_train_step: both work under any interpreter
-import bench_train_step
+import bench_patchmatchnet  # stdlib-only at import, like interleave: both work under any interpreter
+import interleave
 
 ROOT = bench_patchmatchnet.REPO_ROOT
 REFERENCE = bench_patchmatchnet.SHARED / "reference" / "patchmatchnet"
@@ -174,9 +182,10 @@ def official_child(ns) -> dict:
         model(*args)
         t2 = time.perf_counter()
         model(*args)  # the warm-up forward
-        out = _timed(lambda: model(*args), ns.runs)
-    return {**out, "import_s": import_s, "init_s": t1 - t0, "compile_s": 0.0, "first_forward_s": t2 - t1,
-            "first_call_s": t2 - t0, "threads": torch.get_num_threads(), "version": f"torch {torch.__version__}"}
+    forward = torch.no_grad()(lambda: model(*args))
+    return forward, {"import_s": import_s, "init_s": t1 - t0, "compile_s": 0.0, "first_forward_s": t2 - t1,
+                     "first_call_s": t2 - t0, "threads": torch.get_num_threads(),
+                     "version": f"torch {torch.__version__}"}, None
 
 
 def ours_child(ns) -> dict:
@@ -213,12 +222,25 @@ def ours_child(ns) -> dict:
     jax.block_until_ready(compiled(variables, *args))
     t3 = time.perf_counter()
     jax.block_until_ready(compiled(variables, *args))  # the warm-up forward
-    out = _timed(lambda: jax.block_until_ready(compiled(variables, *args)), ns.runs)
-    out["gflop"] = model_gflop(model_config, variables, args)
-    return {**out, "import_s": import_s, "init_s": t1 - t0, "compile_s": t2 - t1, "trace_s": t_trace - t1,
+    info = {"import_s": import_s, "init_s": t1 - t0, "compile_s": t2 - t1, "trace_s": t_trace - t1,
             "lower_s": t_lower - t_trace, "xla_compile_s": t_xla - t_lower, "first_forward_s": t3 - t2,
             "first_call_s": t3 - t0, "threads": len(os.sched_getaffinity(0)), "version": f"JAX {jax.__version__}",
             "devices": str(jax.devices())}
+    return (lambda: jax.block_until_ready(compiled(variables, *args))), info, (
+        lambda: {"gflop": model_gflop(model_config, variables, args)})
+
+
+def run_child(ns) -> None:
+    """A child's whole life: its model's first call, then either ``--runs`` timed forwards and
+    one JSON line of figures, or (``--serve``) :func:`interleave.serve`'s timed forwards, one
+    for each ``run`` read on stdin."""
+    forward, info, after = (official_child if ns.child.startswith("official") else ours_child)(ns)
+    if ns.serve:
+        interleave.serve(forward, info, after)
+        return
+    info.update(_timed(forward, ns.runs))
+    info.update(after() if after else {})
+    print(json.dumps(info))
 
 
 def load_model(name: str) -> tuple:
@@ -298,9 +320,9 @@ def measure(cmd: list[str], ns, env: dict) -> dict:
     CPU time, ``--attempts`` times at most; its figures with ``cpu_share`` and ``discarded``."""
     ticks = os.sysconf("SC_CLK_TCK")
     for attempt in range(1, ns.attempts + 1):
-        jiffies, usage = bench_train_step._busy_jiffies(), os.times()
+        jiffies, usage = interleave.busy_jiffies(), os.times()
         proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT)
-        machine_s = (bench_train_step._busy_jiffies() - jiffies) / ticks
+        machine_s = (interleave.busy_jiffies() - jiffies) / ticks
         own_s = sum(getattr(os.times(), k) - getattr(usage, k) for k in ("children_user", "children_system"))
         if proc.returncode:
             raise RuntimeError(f"{' '.join(cmd)} failed:\n{proc.stderr[-4000:]}")
@@ -312,6 +334,36 @@ def measure(cmd: list[str], ns, env: dict) -> dict:
               f"machine's busy time; attempt {attempt} of {ns.attempts})", file=sys.stderr, flush=True)
         result["noisy"] = True  # kept, and marked, when every attempt was noisy
     return result
+
+
+def child_command(model: str, inputs: pathlib.Path, ns) -> list[str]:
+    """The command line of ``model``'s child process for the inputs file ``inputs``."""
+    official = model.startswith("official")
+    cmd = [ns.official_python if official else sys.executable, __file__, "--child", model, "--inputs", str(inputs),
+           "--runs", str(ns.runs), "--threads", str(ns.threads)]
+    return cmd + (["--official", ns.official, "--official-ckpt", ns.official_ckpt] if official else [])
+
+
+def interleaved(models: list[str], size: str, inputs: pathlib.Path, rnd: int, ns, env: dict) -> list[dict]:
+    """One round of ``--interleave`` (:func:`interleave.take_turns`): every model's child started
+    in turn, then ``--runs`` single forwards of each, the models taking turns.
+
+    Returns one result per model and forward, with ``round`` ``rnd * runs + i`` for the i-th
+    forward: :func:`combine_rounds` then takes each ratio between forwards of the same turn. The
+    first call and peak RSS are the process's (the same in each of its results)."""
+    children = {LABELS[m]: {"cmd": child_command(m, inputs, ns) + ["--serve"], "env": child_environment(m, env),
+                            "cwd": ROOT} for m in models}
+    print(f"{size}, round {rnd + 1} of {ns.rounds}:", file=sys.stderr, flush=True)
+    taken = interleave.take_turns(children, ns.runs, attempts=ns.attempts, min_cpu_share=ns.min_cpu_share)
+    results = []
+    for model in models:
+        t = taken[LABELS[model]]
+        info = {k: v for k, v in t["ready"].items() if k != "ready"}
+        runs = [c["wall_s"] for c in t["calls"]]
+        results += [{**info, **t["final"], "median_s": c["wall_s"], "runs_s": runs, "cpu_share": c["cpu_share"],
+                     "discarded": c["discarded"], "noisy": c["noisy"], "model": model, "size": size,
+                     "round": rnd * ns.runs + i} for i, c in enumerate(t["calls"])]
+    return results
 
 
 def child_environment(model: str, environ: dict) -> dict:
@@ -358,10 +410,11 @@ def table(results: list[dict], ns, cpu: str) -> str:
     """The printed table of :func:`combine_rounds`' rows."""
 
     def cell(r, key, fmt):
-        spread = f" ({r[key + '_range'][0]:{fmt}}-{r[key + '_range'][1]:{fmt}})" if r["rounds"] > 1 else ""
+        lo, hi = r[key + "_range"]
+        spread = f" ({lo:{fmt}}-{hi:{fmt}})" if f"{lo:{fmt}}" != f"{hi:{fmt}}" else ""
         ratio = r[f"{key}_ratio"]  # ratios to the official as run
         text = f"{ratio:.2f}" if ratio is not None else ""
-        if ratio is not None and r["rounds"] > 1:
+        if ratio is not None and f"{r[key + '_ratio_range'][0]:.2f}" != f"{r[key + '_ratio_range'][1]:.2f}":
             text += f" ({r[key + '_ratio_range'][0]:.2f}-{r[key + '_ratio_range'][1]:.2f})"
         return f"{r[key]:{fmt}}{spread} | {text}"
 
@@ -374,9 +427,12 @@ def table(results: list[dict], ns, cpu: str) -> str:
     lines = [f"DTU scan24, view 0 (sources 1, 10, 9, 12), batch 1; CPU: {cpu}",
              f"{ns.threads or 'default'} threads; {versions.get('official', '')} ({ns.official}, c6d2dce, "
              f"model_000007.ckpt, eval.sh DTU settings), ours {versions.get('ds_pmnet', versions.get('patchmatchnet'))}"
-             f"; forward: median of {ns.runs} after one warm-up"
-             + (f"; {ns.rounds} rounds, the models alternating: medians over the rounds (lowest-highest), ratios "
-                "within each round" if ns.rounds > 1 else ""),
+             + (f"; interleaved: {ns.runs} single forwards of each model after one warm-up, the models taking "
+                f"turns, in {ns.rounds} round(s) of fresh processes: forward and ratio the medians over the "
+                "forwards (lowest-highest), each ratio between the forwards of one turn" if ns.interleave else
+                f"; forward: median of {ns.runs} after one warm-up"
+                + (f"; {ns.rounds} rounds, the models alternating: medians over the rounds (lowest-highest), "
+                   "ratios within each round" if ns.rounds > 1 else "")),
              "",
              "| input | model | forward median (s) | ours / official | first call (s) | ours / official "
              "| peak RSS (MiB) | ours / official | GFLOP | GFLOP/s | CPU share | discarded |",
@@ -403,8 +459,10 @@ def table(results: list[dict], ns, cpu: str) -> str:
               "persistent cache; torch has none) and the first forward. peak RSS: the process's ru_maxrss. "
               "GFLOP: XLA's count of the model's arithmetic (bench_vs_official.model_gflop; the official's is "
               "the port's, the same network). CPU share: the process's CPU time over the machine's busy time"
-              + (" (the lowest of the rounds)." if ns.rounds > 1 else "."),
-              f"{discarded} noisy run(s) discarded (min CPU share {ns.min_cpu_share:g}, {ns.attempts} attempts)."]
+              + (" (the lowest of the forwards)." if ns.interleave else " (the lowest of the rounds)."
+                 if ns.rounds > 1 else "."),
+              f"{discarded} noisy {'forward' if ns.interleave else 'run'}(s) discarded (min CPU share "
+              f"{ns.min_cpu_share:g}, {ns.attempts} attempts)."]
     return "\n".join(lines)
 
 
@@ -427,13 +485,17 @@ def main(argv=None) -> int:
     p.add_argument("--attempts", type=int, default=3, help="tries per measurement when runs are noisy")
     p.add_argument("--min-cpu-share", type=float, default=0.9, help="repeat a run whose process had less than "
                    "this share of the machine's busy CPU time (0 accepts every run)")
+    p.add_argument("--interleave", action="store_true", help="keep every model's process waiting after its "
+                   "first call and time single forwards of each in turn, so each ratio is between forwards run "
+                   "seconds apart (--runs forwards per model and round)")
     p.add_argument("--json", default=None, help="also write the figures here")
     p.add_argument("--child", choices=MODELS, help=argparse.SUPPRESS)
     p.add_argument("--inputs", help=argparse.SUPPRESS)
+    p.add_argument("--serve", action="store_true", help=argparse.SUPPRESS)
     ns = p.parse_args(argv)
     if ns.child:
         _pin(ns.threads)
-        print(json.dumps(official_child(ns) if ns.child.startswith("official") else ours_child(ns)))
+        run_child(ns)
         return 0
 
     models = [m for m in MODELS if m in ns.models.split(",")]
@@ -456,14 +518,12 @@ def main(argv=None) -> int:
             inputs = pathlib.Path(tmp) / f"inputs_{size}.npz"
             write_inputs(width, height, inputs)
             for rnd in range(ns.rounds):
+                if ns.interleave:
+                    results += interleaved(models, size, inputs, rnd, ns, env)
+                    continue
                 for model in models:
                     print(f"{size}: {LABELS[model]}, round {rnd + 1} of {ns.rounds}...", file=sys.stderr, flush=True)
-                    official = model.startswith("official")
-                    python = ns.official_python if official else sys.executable
-                    cmd = [python, __file__, "--child", model, "--inputs", str(inputs), "--runs", str(ns.runs),
-                           "--threads", str(ns.threads)]
-                    cmd += ["--official", ns.official, "--official-ckpt", ns.official_ckpt] if official else []
-                    r = measure(cmd, ns, child_environment(model, env))
+                    r = measure(child_command(model, inputs, ns), ns, child_environment(model, env))
                     r.update(model=model, size=size, round=rnd)
                     results.append(r)
     rows = combine_rounds(results)
