@@ -109,12 +109,8 @@ def _pin(threads: int) -> None:
 
 def _timed(forward, runs: int) -> dict:
     """``runs`` timed calls of ``forward()`` (which returns once the result is ready)."""
-    wall, cpu = [], []
-    for _ in range(runs):
-        t0, c0 = time.perf_counter(), time.process_time()
-        forward()
-        wall.append(time.perf_counter() - t0)
-        cpu.append(time.process_time() - c0)
+    calls = [interleave.timed_once(forward) for _ in range(runs)]
+    wall, cpu = [c["wall_s"] for c in calls], [c["process_cpu_s"] for c in calls]
     return {"runs_s": wall, "median_s": statistics.median(wall), "process_cpu_s": cpu,
             "median_process_cpu_s": statistics.median(cpu), "peak_rss_MiB": bench_patchmatchnet._rss_mib()}
 
@@ -154,7 +150,7 @@ def _official_inputs(torch, np, inputs) -> tuple:
     return imgs, proj, dmin, dmax
 
 
-def official_child(ns) -> dict:
+def official_child(ns) -> tuple:
     t0 = time.perf_counter()
     import numpy as np
 
@@ -188,7 +184,7 @@ def official_child(ns) -> dict:
                      "version": f"torch {torch.__version__}"}, None
 
 
-def ours_child(ns) -> dict:
+def ours_child(ns) -> tuple:
     t0 = time.perf_counter()
     sys.path.insert(0, str(ROOT))
     import jax
@@ -231,9 +227,10 @@ def ours_child(ns) -> dict:
 
 
 def run_child(ns) -> None:
-    """A child's whole life: its model's first call, then either ``--runs`` timed forwards and
-    one JSON line of figures, or (``--serve``) :func:`interleave.serve`'s timed forwards, one
-    for each ``run`` read on stdin."""
+    """A child's whole life: its model's first call (``official_child`` or ``ours_child``, which
+    return the model's forward, the first call's figures, and a function for the figures taken
+    after the timing), then either ``--runs`` timed forwards and one JSON line of figures, or
+    (``--serve``) :func:`interleave.serve`'s timed forwards, one for each ``run`` on stdin."""
     forward, info, after = (official_child if ns.child.startswith("official") else ours_child)(ns)
     if ns.serve:
         interleave.serve(forward, info, after)
