@@ -43,7 +43,6 @@ import json
 import os
 import pathlib
 import re
-import resource
 import shutil
 import subprocess
 import sys
@@ -167,22 +166,17 @@ def child(args) -> dict:
     # The first step from the same initial state and batch: equal across runs up to float32
     # rounding when the variants compute the same function.
     first = {"loss": float(metrics["loss"]), "grad_norm": float(metrics["grad_norm"])}
-    if args.serve:
-        def one_step():
-            nonlocal state, metrics
-            state, metrics = compiled(state, gbatch)
-            jax.block_until_ready(metrics)
 
-        interleave.serve(one_step, {"init_s": init_s, "compile_s": compile_s, **first})
-        return {}
-    times, faults = [], []
-    for _ in range(args.runs):
-        faults0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-        t0 = time.perf_counter()
+    def one_step():
+        nonlocal state, metrics
         state, metrics = compiled(state, gbatch)
         jax.block_until_ready(metrics)
-        times.append(time.perf_counter() - t0)
-        faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults0)
+
+    if args.serve:
+        interleave.serve(one_step, {"init_s": init_s, "compile_s": compile_s, **first})
+        return {}
+    calls = [interleave.timed_once(one_step) for _ in range(args.runs)]
+    times, faults = [c["wall_s"] for c in calls], [c["faults"] for c in calls]
     out = {"init_s": init_s, "compile_s": compile_s, "step_s": float(np.median(times)), "times": times,
            "faults": float(np.median(faults)), **first}
     if args.profile:
