@@ -18,7 +18,9 @@ them, a smaller or simpler model) or one of the named removals:
   expectation over the hypotheses keeps its gradient).
 
 Every one computes another function (the table gives its first loss and gradient norm beside
-the configured step's): it is a diagnostic of where the time goes, never a speed setting. The
+the configured step's): it is a diagnostic of where the time goes, never a speed setting. Only
+a part that sets ``train.xla_flags`` (each step compiles its own, ``training.step_compiler_options``)
+computes the same function another way: ``'train.xla_flags='`` is the step with XLA's defaults. The
 process compiles every step once (``configs/synthetic_cpu.py``'s batch by default, from
 ``bench_train_step``'s synthetic scenes), then runs ``--rounds`` rounds of ``--steps`` steps of
 each in turn, so a slower or faster spell of the machine falls on all of them alike. The table
@@ -99,7 +101,8 @@ def main(argv=None) -> int:
     from ds_pmnet_jax import runtime
 
     base = config_lib.load_config(ROOT / ns.config if not os.path.isabs(ns.config) else pathlib.Path(ns.config))
-    runtime.add_xla_flags(base.train.xla_flags)  # before JAX starts, as train.py does
+    # No process-wide XLA flags: each run's step compiles its own train.xla_flags
+    # (training.step_compiler_options), so a part may set them ('train.xla_flags=' is XLA's defaults).
     import jax
     import numpy as np
 
@@ -119,7 +122,7 @@ def main(argv=None) -> int:
             model = build_model(cfg.model)
             state = training.create_train_state(model, tx, jax.random.key(cfg.seed), mesh,
                                                 num_views=cfg.data.num_views, height=height, width=width)
-            step = training.make_train_step(model, tx, cfg.loss, jax.random.key(1), mesh)
+            step = training.make_train_step(model, tx, cfg.loss, jax.random.key(1), mesh, xla_flags=cfg.train.xla_flags)
             print(f"{part or '(as configured)'}: compiling...", file=sys.stderr, flush=True)
             t0 = time.perf_counter()
             compiled = step.lower(state, gbatch).compile()  # traced here, inside the removal

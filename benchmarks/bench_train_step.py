@@ -156,7 +156,10 @@ def child(args) -> dict:
                                         height=height, width=width)
     jax.block_until_ready(state)
     init_s = time.perf_counter() - t0
-    step = training.make_train_step(model, tx, cfg.loss, jax.random.key(1), mesh)
+    # As train.py makes it: where the tree compiles train.xla_flags into the step itself, it
+    # gets this config's (older trees have only the process-wide flags above).
+    flags = {"xla_flags": cfg.train.xla_flags} if hasattr(training, "step_compiler_options") else {}
+    step = training.make_train_step(model, tx, cfg.loss, jax.random.key(1), mesh, **flags)
     gbatch = training.global_batch(batch, mesh)
     t0 = time.perf_counter()
     compiled = step.lower(state, gbatch).compile()

@@ -304,9 +304,12 @@ class TrainConfig:
         shape, for another model).
       xla_flags: XLA options for the training process, space-separated, added to ``XLA_FLAGS``
         before JAX starts (``runtime.add_xla_flags``: one the user set in ``XLA_FLAGS`` wins, one
-        this jaxlib does not know is skipped). The default turns off XLA:CPU's YNNPACK fusions,
-        whose elementwise-and-reduce kernels are slow on the gradients' small-channel volumes;
-        "" keeps XLA's defaults. The computed function does not change.
+        this jaxlib does not know is skipped). ``train.train_and_evaluate`` also compiles them
+        into its training and evaluation steps (``make_train_step``'s ``xla_flags``), so called
+        where JAX already runs (a notebook) its steps compile as in ``train.py``'s process,
+        where they add nothing. The default turns off XLA:CPU's YNNPACK fusions, whose
+        elementwise-and-reduce kernels are slow on the gradients' small-channel volumes; ""
+        keeps XLA's defaults. The computed function does not change.
       reuse_heap_memory: set glibc's malloc, first thing, so each step reuses the memory the
         step before it freed instead of faulting its temporaries in from the kernel again
         (``runtime.reuse_heap_memory``). The computed function does not change. Off by

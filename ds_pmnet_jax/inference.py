@@ -42,7 +42,6 @@ import math
 import os
 import pathlib
 import time
-import warnings
 from collections.abc import Callable
 from typing import Any
 
@@ -58,6 +57,7 @@ from ds_pmnet_jax.data.layouts import SceneReader, ViewError
 from ds_pmnet_jax.models.ds_pmnet import DSPMNet, DSPMNetConfig
 from ds_pmnet_jax.models.inputs import INIT_COMPILER_OPTIONS, init_compiler_options, placeholder_inputs
 from ds_pmnet_jax.models.patchmatchnet import PatchmatchNet, PatchmatchNetConfig
+from ds_pmnet_jax.runtime import known_compiler_options
 
 __all__ = [
     "Predictor",
@@ -93,34 +93,6 @@ def _patchmatchnet_forward(variables, images, K, E, depth_range, key, *, model_c
 def _ds_pmnet_forward(variables, images, K, E, depth_range, key, *, model_config):
     out = DSPMNet(model_config).apply(variables, images, K, E, depth_range, key=key)
     return {k: out[k] for k in ("depth", "confidence", "uncertainty", "flow", "mixture_confidence")}
-
-
-@functools.cache
-def _xla_takes(name: str, value) -> bool:
-    """Whether this jaxlib's XLA knows the compile option ``name`` and, for an enum option, its
-    ``value`` (a trivial compile with it: XLA refuses an unknown name or enum value). Cached: it
-    is a fact about the installed jaxlib."""
-    try:
-        jax.jit(lambda x: x + 1, compiler_options={name: value}).lower(np.float32(0)).compile()
-    except Exception as e:  # noqa: BLE001 - jaxlib's error type differs between versions
-        if "No such compile option" in str(e) or "is not a valid enum value" in str(e):
-            return False
-        raise
-    return True
-
-
-def known_compiler_options(options: dict) -> dict:
-    """``options`` without those this jaxlib's XLA does not know (the option, or the value of an
-    enum option), each dropped one named in a warning: a model's own options are tuning, so an
-    older or newer jaxlib runs the model without them."""
-    kept = {}
-    for name, value in options.items():
-        if _xla_takes(name, value):
-            kept[name] = value
-        else:
-            warnings.warn(f"this jaxlib's XLA does not know the compile option {name!r} (or its value {value!r}); "
-                          "compiling without it", stacklevel=2)
-    return kept
 
 
 @functools.cache

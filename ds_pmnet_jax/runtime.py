@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ctypes
+import functools
 import math
 import os
 import pathlib
@@ -12,6 +13,7 @@ import warnings
 
 import jax
 import jax._src.xla_bridge
+import numpy as np
 
 DEFAULT_CACHE_DIR = pathlib.Path.home() / ".cache" / "ds_pmnet_jax" / "jax_compilation_cache"
 # The size limit of the traced programs' folder (program_cache.prune), in MiB.
@@ -148,6 +150,34 @@ def _accepted_by_xla(flag: str) -> bool:
     return probe.returncode == 0
 
 
+@functools.cache
+def _xla_takes(name: str, value) -> bool:
+    """Whether this jaxlib's XLA knows the compile option ``name`` and, for an enum option, its
+    ``value`` (a trivial compile with it: XLA refuses an unknown name or enum value). Cached: it
+    is a fact about the installed jaxlib."""
+    try:
+        jax.jit(lambda x: x + 1, compiler_options={name: value}).lower(np.float32(0)).compile()
+    except Exception as e:  # noqa: BLE001 - jaxlib's error type differs between versions
+        if "No such compile option" in str(e) or "is not a valid enum value" in str(e):
+            return False
+        raise
+    return True
+
+
+def known_compiler_options(options: dict) -> dict:
+    """``options`` without those this jaxlib's XLA does not know (the option, or the value of an
+    enum option), each dropped one named in a warning: a model's own options are tuning, so an
+    older or newer jaxlib runs the model without them."""
+    kept = {}
+    for name, value in options.items():
+        if _xla_takes(name, value):
+            kept[name] = value
+        else:
+            warnings.warn(f"this jaxlib's XLA does not know the compile option {name!r} (or its value {value!r}); "
+                          "compiling without it", stacklevel=2)
+    return kept
+
+
 def add_xla_flags(flags: str) -> list[str]:
     """Append space-separated XLA ``flags`` to ``$XLA_FLAGS``; returns those added.
 
@@ -170,3 +200,39 @@ def add_xla_flags(flags: str) -> list[str]:
     if added:
         os.environ["XLA_FLAGS"] = " ".join([current] + added).strip()
     return added
+
+
+def flags_as_compiler_options(flags: str) -> dict:
+    """Space-separated XLA ``flags`` (``--name=value``; a bare ``--name`` is true) as one
+    program's compile options (``jax.jit``'s ``compiler_options``): ``{name: value}``.
+
+    It gives a jitted function the options that :func:`add_xla_flags` would give the whole
+    process, where that is too late (JAX's backend already started: a notebook, the tests) or
+    too wide. A flag whose name ``$XLA_FLAGS`` already sets is left out: the process-wide value
+    then applies to every compile (the user's, or the same flag ``add_xla_flags`` put there),
+    so a process that ran ``add_xla_flags(flags)`` first compiles the same program with or
+    without these options. One this jaxlib's XLA does not know is dropped with a warning
+    (:func:`known_compiler_options`).
+    """
+    already = {f.split("=")[0] for f in os.environ.get("XLA_FLAGS", "").split()}
+    options = {}
+    for flag in flags.split():
+        if not flag.startswith("--"):
+            raise ValueError(f"XLA flag {flag!r} in {flags!r} does not start with '--'")
+        name, sep, value = flag.partition("=")
+        if name not in already:
+            options[name[2:]] = _option_value(value) if sep else True
+    return known_compiler_options(options)
+
+
+def _option_value(text: str):
+    """A flag's value as XLA's compile options take it: a bool, an int or a float where the
+    text is one (XLA refuses the text "true" for a bool option), else the text (enums, lists)."""
+    if text.lower() in ("true", "false"):
+        return text.lower() == "true"
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text

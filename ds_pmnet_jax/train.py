@@ -537,11 +537,12 @@ def train_and_evaluate(config: ExperimentConfig, workdir) -> dict:
     if is_main:  # only now: the run goes on with this config (checked, restored or initialised)
         config_lib.save_json(config, workdir / "config.json")
 
-    train_step = training.make_train_step(model, tx, config.loss, step_key, mesh, schedule=schedule, donate=False)
+    train_step = training.make_train_step(model, tx, config.loss, step_key, mesh, schedule=schedule, donate=False,
+                                          xla_flags=config.train.xla_flags)
     eval_step, val_bs = None, config.val.batch_size or batch_size
     if data.val is not None and (config.val.every_steps or config.val.picture_every_steps):
         training.check_batch_size(val_bs, mesh)
-        eval_step = training.make_eval_step(model, config.loss, eval_key, mesh)
+        eval_step = training.make_eval_step(model, config.loss, eval_key, mesh, xla_flags=config.train.xla_flags)
     first_val = None
     if eval_step is not None and config.val.every_steps and config.val.at_start and resumed_from is None:
         first_val = _validate(state, eval_step, data.val, val_bs, mesh, config)

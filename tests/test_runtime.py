@@ -46,6 +46,24 @@ def test_adding_flags_after_the_backend_started_is_an_error():
         runtime.add_xla_flags("--xla_cpu_experimental_ynn_fusion_type=")
 
 
+def test_flags_become_one_programs_options_with_their_types_and_the_process_flags_left_alone(monkeypatch):
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_fast_math=false")
+    with pytest.warns(UserWarning, match="xla_no_such_option_here"):
+        got = runtime.flags_as_compiler_options(
+            "--xla_cpu_experimental_ynn_fusion_type= --xla_cpu_use_fusion_emitters=False --xla_cpu_enable_fast_math "
+            "--xla_cpu_parallel_codegen_split_count=4 --xla_no_such_option_here=1 --xla_cpu_enable_fast_min_max")
+    # Typed as XLA takes them (it refuses the text "true" for a bool); the one $XLA_FLAGS sets is
+    # left to the process-wide value, the unknown one dropped.
+    assert got == {"xla_cpu_experimental_ynn_fusion_type": "", "xla_cpu_use_fusion_emitters": False,
+                   "xla_cpu_parallel_codegen_split_count": 4, "xla_cpu_enable_fast_min_max": True}
+    assert all(type(v) is type(w) for v, w in zip(got.values(), ("", False, 4, True)))
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_experimental_ynn_fusion_type=")
+    assert runtime.flags_as_compiler_options("--xla_cpu_experimental_ynn_fusion_type=") == {}
+    assert runtime.flags_as_compiler_options("") == {}
+    with pytest.raises(ValueError, match="'xla_cpu_enable_fast_math' in"):
+        runtime.flags_as_compiler_options("xla_cpu_enable_fast_math")
+
+
 def test_the_compilation_cache_defaults_to_the_users_cache_folder_and_can_be_turned_off(tmp_path):
     """In child processes (the cache is process-wide JAX state): the default folder under $HOME,
     $DS_PMNET_CACHE_DIR, and '' for off; a compile then writes an entry into the folder."""

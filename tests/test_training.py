@@ -127,6 +127,31 @@ def test_sharded_step_matches_single_device_step(tiny):
     assert _max_abs_diff(tiny.new[2].opt_state, tiny.new[1].opt_state) < 1e-5
 
 
+def test_a_step_takes_the_training_xla_flags_as_its_own_options(tiny, monkeypatch):
+    """make_train_step and make_eval_step compile ``xla_flags`` into the step when given
+    (training.step_compiler_options), so a process that JAX already runs can compile a step as
+    train.py's: without XLA:CPU's YNNPACK fusions, which XLA's defaults make even of a small
+    reduction. Without ``xla_flags`` a step keeps the process's settings."""
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    assert training.step_compiler_options() == {"xla_cpu_experimental_ynn_fusion_type": ""}
+    assert training.step_compiler_options("") == {}
+
+    def sum_of_squares(x):
+        return jnp.sum(jnp.square(x), axis=(0, 1))
+
+    x = jnp.ones((64, 64, 16))
+    assert "ynn" in jax.jit(sum_of_squares).lower(x).compile().as_text()
+    assert "ynn" not in jax.jit(sum_of_squares, compiler_options=training.step_compiler_options()).lower(
+        x).compile().as_text()
+    mesh = tiny.meshes[1]
+    batch = training.global_batch(tiny.batch, mesh)
+    # The fixture's train step, made without xla_flags (lowering it again reads JAX's cache).
+    assert "ynn" in tiny.steps[1].lower(tiny.states[1], batch).compile().as_text()
+    step = training.make_eval_step(tiny.model, tiny.cfg.loss, jax.random.key(2), mesh,
+                                   xla_flags=tiny.cfg.train.xla_flags)
+    assert "ynn" not in step.lower(tiny.states[1], batch).compile().as_text()
+
+
 def test_the_init_compile_options_give_the_variables_of_xla_defaults(tiny):
     """create_train_state and inference.init_variables compile model.init without LLVM's
     optimisations (models.inputs.INIT_COMPILER_OPTIONS): the same bits as XLA's defaults, for
