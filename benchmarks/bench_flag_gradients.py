@@ -1,6 +1,6 @@
 """Do ``train.xla_flags`` change the gradients? The feature pyramid's bottom-up trunk in training
 mode (BatchNorm with batch statistics), its parameter gradient compiled with XLA's defaults and
-with the training flags as the program's own options (``training.step_compiler_options``), each
+with the training flags as the program's own options (``runtime.flags_as_compiler_options``), each
 against the same gradient in float64.
 
     python benchmarks/bench_flag_gradients.py                          # the shapes below
@@ -37,11 +37,12 @@ def main(argv=None) -> int:
     from jax.sharding import PartitionSpec as P
 
     from ds_pmnet_jax import runtime, training
+    from ds_pmnet_jax.experiment import TrainConfig
     from ds_pmnet_jax.modules.features import FeaturePyramid
 
     jax.config.update("jax_enable_x64", True)
     net = FeaturePyramid(channels=(16,))  # the trunk and one 1x1 output: the gradient runs through all 11 blocks
-    flags = training.step_compiler_options()
+    flags = runtime.flags_as_compiler_options(TrainConfig.xla_flags)
     print(f"feature trunk gradient against float64; train.xla_flags as options: {flags}; "
           f"CPU: {runtime.cpu_description()}\n")
     print("| images | size | devices | XLA's defaults | train.xla_flags |")

@@ -19,7 +19,7 @@ them, a smaller or simpler model) or one of the named removals:
 
 Every one computes another function (the table gives its first loss and gradient norm beside
 the configured step's): it is a diagnostic of where the time goes, never a speed setting. Only
-a part that sets ``train.xla_flags`` (each step compiles its own, ``training.step_compiler_options``)
+a part that sets ``train.xla_flags`` (each step compiles its own: ``make_train_step``'s ``xla_flags``)
 computes the same function another way: ``'train.xla_flags='`` is the step with XLA's defaults. The
 process compiles every step once (``configs/synthetic_cpu.py``'s batch by default, from
 ``bench_train_step``'s synthetic scenes), then runs ``--rounds`` rounds of ``--steps`` steps of
@@ -102,7 +102,7 @@ def main(argv=None) -> int:
 
     base = config_lib.load_config(ROOT / ns.config if not os.path.isabs(ns.config) else pathlib.Path(ns.config))
     # No process-wide XLA flags: each run's step compiles its own train.xla_flags
-    # (training.step_compiler_options), so a part may set them ('train.xla_flags=' is XLA's defaults).
+    # (make_train_step's xla_flags), so a part may set them ('train.xla_flags=' is XLA's defaults).
     import jax
     import numpy as np
 

@@ -39,6 +39,7 @@ the one-core step's, not the one to compare with other runs).
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import os
 import pathlib
@@ -158,7 +159,8 @@ def child(args) -> dict:
     init_s = time.perf_counter() - t0
     # As train.py makes it: where the tree compiles train.xla_flags into the step itself, it
     # gets this config's (older trees have only the process-wide flags above).
-    flags = {"xla_flags": cfg.train.xla_flags} if hasattr(training, "step_compiler_options") else {}
+    takes_flags = "xla_flags" in inspect.signature(training.make_train_step).parameters
+    flags = {"xla_flags": cfg.train.xla_flags} if takes_flags else {}
     step = training.make_train_step(model, tx, cfg.loss, jax.random.key(1), mesh, **flags)
     gbatch = training.global_batch(batch, mesh)
     t0 = time.perf_counter()

@@ -188,7 +188,7 @@ def add_xla_flags(flags: str) -> list[str]:
     if jax._src.xla_bridge.backends_are_initialized():  # noqa: SLF001 - no public query exists
         raise RuntimeError("add_xla_flags must run before JAX starts its backend")
     current = os.environ.get("XLA_FLAGS", "")
-    set_names = {f.split("=")[0] for f in current.split()}
+    set_names = _names_in_xla_flags()
     added = []
     for flag in flags.split():
         if flag.split("=")[0] in set_names:
@@ -200,6 +200,11 @@ def add_xla_flags(flags: str) -> list[str]:
     if added:
         os.environ["XLA_FLAGS"] = " ".join([current] + added).strip()
     return added
+
+
+def _names_in_xla_flags() -> set[str]:
+    """The flag names (``--name``) that ``$XLA_FLAGS`` sets."""
+    return {f.split("=")[0] for f in os.environ.get("XLA_FLAGS", "").split()}
 
 
 def flags_as_compiler_options(flags: str) -> dict:
@@ -214,7 +219,7 @@ def flags_as_compiler_options(flags: str) -> dict:
     without these options. One this jaxlib's XLA does not know is dropped with a warning
     (:func:`known_compiler_options`).
     """
-    already = {f.split("=")[0] for f in os.environ.get("XLA_FLAGS", "").split()}
+    already = _names_in_xla_flags()
     options = {}
     for flag in flags.split():
         if not flag.startswith("--"):

@@ -54,7 +54,6 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from ds_pmnet_jax import runtime
-from ds_pmnet_jax.experiment import TrainConfig
 from ds_pmnet_jax.losses import ds_pmnet_loss, patchmatchnet_loss
 from ds_pmnet_jax.models.ds_pmnet import DSPMNetConfig
 from ds_pmnet_jax.models.inputs import init_compiler_options, placeholder_inputs
@@ -77,7 +76,6 @@ __all__ = [
     "abstract_train_state",
     "make_train_step",
     "make_eval_step",
-    "step_compiler_options",
     "global_batch",
     "gather",
     "make_checkpoint_manager",
@@ -301,9 +299,15 @@ def make_train_step(model, tx, loss_cfg, step_key: jax.Array, mesh: Mesh, *, sch
       donate: donate the input state's buffers (the caller must not reuse ``state``). The loop
         does not: the state is small, and keeping it means an interrupt between steps always
         finds a whole state to save.
-      xla_flags: XLA flags to compile into this step as its own options
-        (:func:`step_compiler_options`; ``train.py`` passes ``train.xla_flags``, which its
-        process already has, so they add nothing there). None: none, the process's settings.
+      xla_flags: XLA flags (``train.xla_flags``) to compile into this step as its own options
+        (``runtime.flags_as_compiler_options``). ``train.py`` passes its config's, which its
+        process already has, so they add nothing there; where JAX already runs (a notebook, the
+        tests, a benchmark that compares flags in one process) they give this step
+        ``train.py``'s settings. None: none, the process's settings. Steps take them only when
+        asked: with them a sharded step's gradient drifted further from the one-device step's
+        than with XLA's defaults, since the float32 gradient of the feature trunk's batch
+        statistics is sensitive to the order of its sums (README, "Benchmark (the training
+        step on the CPU)").
 
     ``batch`` holds :data:`BATCH_KEYS` as global arrays ``[B, ...]``. ``metrics`` (replicated
     scalars): the loss parts of ``ds_pmnet_loss`` (``loss``, ``depth``, ``nll``, per level),
@@ -340,29 +344,7 @@ def make_train_step(model, tx, loss_cfg, step_key: jax.Array, mesh: Mesh, *, sch
         return new_state, metrics
 
     return jax.jit(step, in_shardings=(repl, data), out_shardings=(repl, repl),
-                   donate_argnums=(0,) if donate else (), compiler_options=_own_options(xla_flags))
-
-
-def _own_options(xla_flags: str | None) -> dict | None:
-    """``jax.jit``'s ``compiler_options`` for a step made with ``xla_flags`` (None: none)."""
-    return (step_compiler_options(xla_flags) or None) if xla_flags is not None else None
-
-
-def step_compiler_options(xla_flags: str | None = None) -> dict:
-    """``xla_flags`` (``train.xla_flags``; None: ``TrainConfig``'s default) as a step's own
-    compile options (``jax.jit``'s ``compiler_options``, through
-    ``runtime.flags_as_compiler_options``).
-
-    ``train.py`` sets those flags for its whole process before JAX starts. Where JAX already
-    runs (a notebook, the tests, a benchmark that compares flags in one process), these options
-    give one step the same settings. Steps take them only when asked (``make_train_step``'s
-    ``xla_flags``): with them a sharded step's gradient drifted further from the one-device
-    step's than with XLA's defaults, since the float32 gradient of the feature trunk's batch
-    statistics is sensitive to the order of its sums (README, "Benchmark (the training step
-    on the CPU)").
-    """
-    return runtime.flags_as_compiler_options(TrainConfig.xla_flags if xla_flags is None else xla_flags)
-
+                   donate_argnums=(0,) if donate else (), compiler_options=_step_options(xla_flags))
 
 
 def make_eval_step(model, loss_cfg, key: jax.Array, mesh: Mesh, *, xla_flags: str | None = None):
@@ -385,7 +367,12 @@ def make_eval_step(model, loss_cfg, key: jax.Array, mesh: Mesh, *, xla_flags: st
         return out, parts
 
     return jax.jit(step, in_shardings=(repl, data), out_shardings=(data, repl),
-                   compiler_options=_own_options(xla_flags))
+                   compiler_options=_step_options(xla_flags))
+
+
+def _step_options(xla_flags: str | None) -> dict | None:
+    """``jax.jit``'s ``compiler_options`` for a step made with ``xla_flags`` (None: none)."""
+    return None if xla_flags is None else runtime.flags_as_compiler_options(xla_flags) or None
 
 
 # ---------------------------------------------------------------------------------------------

@@ -74,17 +74,22 @@ def test_a_child_that_fails_names_its_command_and_error(tmp_path):
 
 
 def test_cpu_share_since_is_high_for_own_work_and_low_while_another_process_works():
-    # 0.3 s of this process's CPU work: the machine's busy time includes it, plus at most the
-    # other cores' (a parallel test worker), so the share is at least about 1 / cores.
-    mark = interleave.usage_mark()
-    t0 = time.process_time()
-    while time.process_time() - t0 < 0.3:
+    # 0.3 s of this process's CPU work. The machine's busy time over a span is at most its CPUs
+    # times the wall time (a tick of rounding on each), so the share is at least this process's
+    # CPU time over that, however busy the other test workers keep the machine meanwhile.
+    cpus = sum(line.startswith("cpu") for line in pathlib.Path("/proc/stat").read_text().splitlines()) - 1
+    tick = 1.0 / os.sysconf("SC_CLK_TCK")
+    mark, cpu0, wall0 = interleave.usage_mark(), time.process_time(), time.perf_counter()
+    while time.process_time() - cpu0 < 0.3:
         pass
     own = interleave.cpu_share_since(mark)
+    cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
+    # os.times() counts in ticks: this process's figure may be two ticks short.
+    floor = (cpu - 2 * tick) / (cpus * (wall + 2 * tick))
     # The same work in a child while this process waits: the machine is busy, this process not.
     mark = interleave.usage_mark()
     subprocess.run([sys.executable, "-c", "import time\nt0 = time.process_time()\n"
                     "while time.process_time() - t0 < 0.3:\n    pass\n"], check=True)
     other = interleave.cpu_share_since(mark)
-    assert 0.8 / os.cpu_count() <= own <= 1.1, own
+    assert floor <= own <= 1.1, (own, floor, cpus, wall)
     assert other < 0.2, other

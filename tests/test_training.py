@@ -29,9 +29,9 @@ import pytest
 from conftest import REPO_ROOT
 
 from ds_pmnet_jax import config as config_lib
-from ds_pmnet_jax import inference, run_log, training
+from ds_pmnet_jax import inference, run_log, runtime, training
 from ds_pmnet_jax.data import synthetic
-from ds_pmnet_jax.experiment import CheckpointConfig, OptimConfig
+from ds_pmnet_jax.experiment import CheckpointConfig, OptimConfig, TrainConfig
 from ds_pmnet_jax.models.ds_pmnet import DSPMNet
 from ds_pmnet_jax.models.inputs import INIT_COMPILER_OPTIONS
 from ds_pmnet_jax.models.patchmatchnet import PatchmatchNetConfig
@@ -129,19 +129,19 @@ def test_sharded_step_matches_single_device_step(tiny):
 
 def test_a_step_takes_the_training_xla_flags_as_its_own_options(tiny, monkeypatch):
     """make_train_step and make_eval_step compile ``xla_flags`` into the step when given
-    (training.step_compiler_options), so a process that JAX already runs can compile a step as
+    (runtime.flags_as_compiler_options), so a process that JAX already runs can compile a step as
     train.py's: without XLA:CPU's YNNPACK fusions, which XLA's defaults make even of a small
     reduction. Without ``xla_flags`` a step keeps the process's settings."""
     monkeypatch.delenv("XLA_FLAGS", raising=False)
-    assert training.step_compiler_options() == {"xla_cpu_experimental_ynn_fusion_type": ""}
-    assert training.step_compiler_options("") == {}
+    options = runtime.flags_as_compiler_options(TrainConfig.xla_flags)
+    assert options == {"xla_cpu_experimental_ynn_fusion_type": ""}
 
     def sum_of_squares(x):
         return jnp.sum(jnp.square(x), axis=(0, 1))
 
     x = jnp.ones((64, 64, 16))
     assert "ynn" in jax.jit(sum_of_squares).lower(x).compile().as_text()
-    assert "ynn" not in jax.jit(sum_of_squares, compiler_options=training.step_compiler_options()).lower(
+    assert "ynn" not in jax.jit(sum_of_squares, compiler_options=options).lower(
         x).compile().as_text()
     mesh = tiny.meshes[1]
     batch = training.global_batch(tiny.batch, mesh)
