@@ -17,7 +17,17 @@ and ``ds_pmnet_reuse_heap_memory`` add rows with glibc's malloc set as training 
 glibc's defaults, as ``evaluate.py`` and the official code run; ``official_huge_pages``,
 ``patchmatchnet_huge_pages`` and ``ds_pmnet_huge_pages`` add rows with transparent huge pages, as
 ``train.py`` restarts itself with them (``ds_pmnet_jax.huge_pages``; the ratios are always to the
-``official`` row).
+``official`` row). ``ds_pmnet_no_ynnpack`` adds DS-PMNet compiled without YNNPACK (its
+convolutions as XLA's own code, like the rest of it).
+
+``--max-isa AVX2`` emulates a CPU without AVX-512 on one that has it: the official process runs
+with ``ATEN_CPU_CAPABILITY=avx2`` and ``ONEDNN_MAX_CPU_ISA=AVX2`` (torch's own kernels and its
+oneDNN convolutions; the child reports the capability torch then ran with), ours with
+``--xla_cpu_max_isa=AVX2`` added to ``XLA_FLAGS`` (the code XLA generates) and the same oneDNN
+cap. YNNPACK, which runs DS-PMNet's convolutions, has no such switch and keeps the CPU's own
+kernels: the ``ds_pmnet_no_ynnpack`` row is DS-PMNet with every loop under the cap. It is an
+emulation (another core's caches, clocks and instruction timings than an AVX2 CPU's), never a
+measurement on one.
 
 Inputs: DTU scan24 (``../shared/data/dtu_scan24``), reference view 0 with sources 1, 10, 9, 12,
 batch 1, as our :class:`SceneReader` reads them: the 800x600 JPEGs as they are, resized with
@@ -78,7 +88,7 @@ REFERENCE = bench_patchmatchnet.SHARED / "reference" / "patchmatchnet"
 DEFAULT_OFFICIAL = REFERENCE / "official_code_c6d2dce"
 MODELS = ("official", "patchmatchnet", "ds_pmnet", "patchmatchnet_xla_defaults", "ds_pmnet_xla_defaults",
           "patchmatchnet_keep_freed_memory", "patchmatchnet_reuse_heap_memory", "ds_pmnet_reuse_heap_memory",
-          "official_huge_pages", "patchmatchnet_huge_pages", "ds_pmnet_huge_pages")
+          "official_huge_pages", "patchmatchnet_huge_pages", "ds_pmnet_huge_pages", "ds_pmnet_no_ynnpack")
 LABELS = {"official": "official PatchmatchNet (torch)", "patchmatchnet": "our PatchmatchNet port (JAX)",
           "ds_pmnet": "our DS-PMNet (JAX)",
           "patchmatchnet_xla_defaults": "our PatchmatchNet port (JAX), XLA's default options",
@@ -88,7 +98,10 @@ LABELS = {"official": "official PatchmatchNet (torch)", "patchmatchnet": "our Pa
           "ds_pmnet_reuse_heap_memory": "our DS-PMNet (JAX), freed heap memory reused",
           "official_huge_pages": "official PatchmatchNet (torch), transparent huge pages",
           "patchmatchnet_huge_pages": "our PatchmatchNet port (JAX), transparent huge pages",
-          "ds_pmnet_huge_pages": "our DS-PMNet (JAX), transparent huge pages"}
+          "ds_pmnet_huge_pages": "our DS-PMNet (JAX), transparent huge pages",
+          "ds_pmnet_no_ynnpack": "our DS-PMNet (JAX), without YNNPACK"}
+# --max-isa: each library's own cap (ATen's kernels, oneDNN's, the code XLA generates).
+ISA_CAPS = {"AVX2": {"ATEN_CPU_CAPABILITY": "avx2", "ONEDNN_MAX_CPU_ISA": "AVX2", "xla_cpu_max_isa": "AVX2"}}
 # eval.sh's DTU settings, listed stage 1, 2, 3 as the official code takes them.
 EVAL_SH_DTU = {"patchmatch_interval_scale": [0.005, 0.0125, 0.025], "propagation_range": [6, 4, 2],
                "patchmatch_iteration": [1, 2, 2], "patchmatch_num_sample": [8, 8, 16],
@@ -181,7 +194,7 @@ def official_child(ns) -> tuple:
     forward = torch.no_grad()(lambda: model(*args))
     return forward, {"import_s": import_s, "init_s": t1 - t0, "compile_s": 0.0, "first_forward_s": t2 - t1,
                      "first_call_s": t2 - t0, "threads": torch.get_num_threads(),
-                     "version": f"torch {torch.__version__}"}, None
+                     "version": f"torch {torch.__version__}", "isa": torch.backends.cpu.get_cpu_capability()}, None
 
 
 def ours_child(ns) -> tuple:
@@ -204,7 +217,13 @@ def ours_child(ns) -> tuple:
     t1 = time.perf_counter()
     # The forward as evaluate.py compiles it: with the model's XLA options (inference.MODEL_COMPILER_OPTIONS),
     # or with XLA's defaults for the *_xla_defaults rows.
-    predict = inference.make_predict_fn(model_config, {} if ns.child.endswith("_xla_defaults") else None)
+    options = None
+    if ns.child.endswith("_xla_defaults"):
+        options = {}
+    elif ns.child.endswith("_no_ynnpack"):
+        options = {**inference.MODEL_COMPILER_OPTIONS[type(model_config).__name__],
+                   "xla_cpu_experimental_ynn_fusion_type": ""}
+    predict = inference.make_predict_fn(model_config, options)
     forward = jax.jit(predict.forward, compiler_options=predict.compiler_options or None)
     traced = forward.trace(variables, *args)
     t_trace = time.perf_counter()
@@ -221,9 +240,18 @@ def ours_child(ns) -> tuple:
     info = {"import_s": import_s, "init_s": t1 - t0, "compile_s": t2 - t1, "trace_s": t_trace - t1,
             "lower_s": t_lower - t_trace, "xla_compile_s": t_xla - t_lower, "first_forward_s": t3 - t2,
             "first_call_s": t3 - t0, "threads": len(os.sched_getaffinity(0)), "version": f"JAX {jax.__version__}",
-            "devices": str(jax.devices())}
+            "devices": str(jax.devices()), "isa": _xla_isa(predict.compiler_options)}
     return (lambda: jax.block_until_ready(compiled(variables, *args))), info, (
         lambda: {"gflop": model_gflop(model_config, variables, args)})
+
+
+def _xla_isa(options: dict) -> str:
+    """The ISA this process's XLA generates code for, and whether YNNPACK (which keeps the CPU's
+    own kernels) runs part of the forward."""
+    caps = [f.partition("=")[2] for f in os.environ.get("XLA_FLAGS", "").split() if f.startswith("--xla_cpu_max_isa=")]
+    ynnpack = options.get("xla_cpu_experimental_ynn_fusion_type", "default") != ""
+    xla = caps[-1] if caps else "the CPU's"
+    return f"XLA: {xla}" + ("; YNNPACK: the CPU's" if ynnpack else "")
 
 
 def run_child(ns) -> None:
@@ -348,8 +376,8 @@ def interleaved(models: list[str], size: str, inputs: pathlib.Path, rnd: int, ns
     Returns one result per model and forward, with ``round`` ``rnd * runs + i`` for the i-th
     forward: :func:`combine_rounds` then takes each ratio between forwards of the same turn. The
     first call and peak RSS are the process's (the same in each of its results)."""
-    children = {LABELS[m]: {"cmd": child_command(m, inputs, ns) + ["--serve"], "env": child_environment(m, env),
-                            "cwd": ROOT} for m in models}
+    children = {LABELS[m]: {"cmd": child_command(m, inputs, ns) + ["--serve"],
+                            "env": child_environment(m, env, ns.max_isa), "cwd": ROOT} for m in models}
     print(f"{size}, round {rnd + 1} of {ns.rounds}:", file=sys.stderr, flush=True)
     taken = interleave.take_turns(children, ns.runs, attempts=ns.attempts, min_cpu_share=ns.min_cpu_share)
     results = []
@@ -363,13 +391,20 @@ def interleaved(models: list[str], size: str, inputs: pathlib.Path, rnd: int, ns
     return results
 
 
-def child_environment(model: str, environ: dict) -> dict:
+def child_environment(model: str, environ: dict, max_isa: str | None = None) -> dict:
     """A model's process environment: glibc's defaults, as ``evaluate.py`` and the official code
     run; the ``*_huge_pages`` rows with transparent huge pages, as ``train.py`` restarts itself
-    (``ds_pmnet_jax.huge_pages``)."""
+    (``ds_pmnet_jax.huge_pages``). ``max_isa`` (a key of :data:`ISA_CAPS`) caps the instruction
+    set of torch's and oneDNN's kernels and of the code XLA generates."""
     from ds_pmnet_jax import huge_pages  # standard library only: no JAX in this parent
 
-    return huge_pages.setting(environ, model.endswith("_huge_pages"))
+    env = huge_pages.setting(environ, model.endswith("_huge_pages"))
+    if max_isa:
+        cap = ISA_CAPS[max_isa]
+        env.update(ATEN_CPU_CAPABILITY=cap["ATEN_CPU_CAPABILITY"], ONEDNN_MAX_CPU_ISA=cap["ONEDNN_MAX_CPU_ISA"])
+        if not model.startswith("official"):
+            env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} --xla_cpu_max_isa={cap['xla_cpu_max_isa']}".strip()
+    return env
 
 
 ROUND_KEYS = ("median_s", "first_call_s", "peak_rss_MiB")
@@ -421,6 +456,7 @@ def table(results: list[dict], ns, cpu: str) -> str:
 
     ports = {r["size"]: r["gflop"] for r in results if r["model"].startswith("patchmatchnet") and r.get("gflop")}
     versions = {r["model"]: r["version"] for r in results}
+    isas = {r["model"]: r.get("isa", "?") for r in results}
     lines = [f"DTU scan24, view 0 (sources 1, 10, 9, 12), batch 1; CPU: {cpu}",
              f"{ns.threads or 'default'} threads; {versions.get('official', '')} ({ns.official}, c6d2dce, "
              f"model_000007.ckpt, eval.sh DTU settings), ours {versions.get('ds_pmnet', versions.get('patchmatchnet'))}"
@@ -430,6 +466,8 @@ def table(results: list[dict], ns, cpu: str) -> str:
                 f"; forward: median of {ns.runs} after one warm-up"
                 + (f"; {ns.rounds} rounds, the models alternating: medians over the rounds (lowest-highest), "
                    "ratios within each round" if ns.rounds > 1 else "")),
+             "instruction sets" + (f" (--max-isa {ns.max_isa})" if ns.max_isa else "") + ": "
+             + "; ".join(f"{LABELS[m]}: {isa}" for m, isa in isas.items()),
              "",
              "| input | model | forward median (s) | ours / official | first call (s) | ours / official "
              "| peak RSS (MiB) | ours / official | GFLOP | GFLOP/s | CPU share | discarded |",
@@ -485,6 +523,8 @@ def main(argv=None) -> int:
     p.add_argument("--interleave", action="store_true", help="keep every model's process waiting after its "
                    "first call and time single forwards of each in turn, so each ratio is between forwards run "
                    "seconds apart (--runs forwards per model and round)")
+    p.add_argument("--max-isa", choices=sorted(ISA_CAPS), default=None, help="emulate a CPU with at most this "
+                   "instruction set: torch's, oneDNN's and XLA's own caps (YNNPACK has none; see the docstring)")
     p.add_argument("--json", default=None, help="also write the figures here")
     p.add_argument("--child", choices=MODELS, help=argparse.SUPPRESS)
     p.add_argument("--inputs", help=argparse.SUPPRESS)
@@ -520,7 +560,7 @@ def main(argv=None) -> int:
                     continue
                 for model in models:
                     print(f"{size}: {LABELS[model]}, round {rnd + 1} of {ns.rounds}...", file=sys.stderr, flush=True)
-                    r = measure(child_command(model, inputs, ns), ns, child_environment(model, env))
+                    r = measure(child_command(model, inputs, ns), ns, child_environment(model, env, ns.max_isa))
                     r.update(model=model, size=size, round=rnd)
                     results.append(r)
     rows = combine_rounds(results)
