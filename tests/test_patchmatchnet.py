@@ -375,10 +375,15 @@ def test_parity_800x600_three_views_and_own_prng(variables):
         assert conf["mean"] <= 1e-3
         vw = _stats("view_weights_stage3", out["view_weights"][0].transpose(2, 0, 1), rec["view_weights_stage3"])
         assert vw["max"] <= 1e-3
-        # The argmax may flip only between (nearly) tied probabilities.
+        # The argmax may flip only between (nearly) tied probabilities: past a margin of 0.02
+        # between the top two on at most 0.01 % of the pixels (with oneDNN's AVX2 kernels a
+        # pixel whose two best hypotheses lie far apart flips; README, "PatchmatchNet parity"),
+        # and past 0.1 nowhere.
         prob = np.sort(out["prob"][0], axis=0)
-        decisive = prob[-1] - prob[-2] > 0.02
-        assert (out["prob"][0].argmax(axis=0) == rec["stage1_prob_argmax"])[decisive].all()
+        margin = prob[-1] - prob[-2]
+        flipped = out["prob"][0].argmax(axis=0) != rec["stage1_prob_argmax"]
+        assert (flipped & (margin > 0.02)).mean() <= 1e-4, np.sort(margin[flipped])[-5:]
+        assert not (flipped & (margin > 0.1)).any(), np.sort(margin[flipped])[-5:]
         if name == "scan24_view00.npz":
             view0 = (rec, inputs)
 
