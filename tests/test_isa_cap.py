@@ -56,5 +56,7 @@ def test_the_avx2_cap_reaches_every_library_and_xla_then_writes_no_avx512(tmp_pa
     evex, ymm = _evex_instructions(ours, tmp_path / "capped")
     assert evex == 0 and ymm > 0, (evex, ymm)  # vector code, none of it AVX-512
     flags = pathlib.Path("/proc/cpuinfo").read_text().split()
-    if "avx512f" in flags:  # the check sees AVX-512 where XLA writes it
+    # The check sees AVX-512 where XLA writes it: with AVX-512, the compares of the max and the
+    # argmax write mask registers, which only EVEX encodes.
+    if "avx512f" in flags and "avx512vl" in flags:
         assert _evex_instructions(uncapped, tmp_path / "uncapped")[0] > 0
