@@ -100,8 +100,9 @@ LABELS = {"official": "official PatchmatchNet (torch)", "patchmatchnet": "our Pa
           "patchmatchnet_huge_pages": "our PatchmatchNet port (JAX), transparent huge pages",
           "ds_pmnet_huge_pages": "our DS-PMNet (JAX), transparent huge pages",
           "ds_pmnet_no_ynnpack": "our DS-PMNet (JAX), without YNNPACK"}
-# --max-isa: each library's own cap (ATen's kernels, oneDNN's, the code XLA generates).
-ISA_CAPS = {"AVX2": {"ATEN_CPU_CAPABILITY": "avx2", "ONEDNN_MAX_CPU_ISA": "AVX2", "xla_cpu_max_isa": "AVX2"}}
+# --max-isa: each library's own cap, as every child's environment (ATen's kernels, oneDNN's) and
+# as our children's XLA flag (the code XLA generates).
+ISA_CAPS = {"AVX2": ({"ATEN_CPU_CAPABILITY": "avx2", "ONEDNN_MAX_CPU_ISA": "AVX2"}, "--xla_cpu_max_isa=AVX2")}
 # eval.sh's DTU settings, listed stage 1, 2, 3 as the official code takes them.
 EVAL_SH_DTU = {"patchmatch_interval_scale": [0.005, 0.0125, 0.025], "propagation_range": [6, 4, 2],
                "patchmatch_iteration": [1, 2, 2], "patchmatch_num_sample": [8, 8, 16],
@@ -400,10 +401,10 @@ def child_environment(model: str, environ: dict, max_isa: str | None = None) -> 
 
     env = huge_pages.setting(environ, model.endswith("_huge_pages"))
     if max_isa:
-        cap = ISA_CAPS[max_isa]
-        env.update(ATEN_CPU_CAPABILITY=cap["ATEN_CPU_CAPABILITY"], ONEDNN_MAX_CPU_ISA=cap["ONEDNN_MAX_CPU_ISA"])
+        libraries, xla_flag = ISA_CAPS[max_isa]
+        env.update(libraries)
         if not model.startswith("official"):
-            env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} --xla_cpu_max_isa={cap['xla_cpu_max_isa']}".strip()
+            env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} {xla_flag}".strip()
     return env
 
 

@@ -143,6 +143,15 @@ def test_a_step_takes_the_training_xla_flags_as_its_own_options(tiny, monkeypatc
     assert "ynn" in jax.jit(sum_of_squares).lower(x).compile().as_text()
     assert "ynn" not in jax.jit(sum_of_squares, compiler_options=options).lower(
         x).compile().as_text()
+    # Both steps hand jax.jit the options when given, and none without (read off the call).
+    real_jit, seen = jax.jit, []
+    monkeypatch.setattr(jax, "jit", lambda *a, **kw: seen.append(kw.get("compiler_options")) or real_jit(*a, **kw))
+    for flags in (tiny.cfg.train.xla_flags, None):
+        training.make_train_step(tiny.model, tiny.tx, tiny.cfg.loss, jax.random.key(1), tiny.meshes[1],
+                                 xla_flags=flags)
+        training.make_eval_step(tiny.model, tiny.cfg.loss, jax.random.key(2), tiny.meshes[1], xla_flags=flags)
+    monkeypatch.setattr(jax, "jit", real_jit)
+    assert seen == [options, options, None, None]
     mesh = tiny.meshes[1]
     batch = training.global_batch(tiny.batch, mesh)
     # The fixture's train step, made without xla_flags (lowering it again reads JAX's cache).
